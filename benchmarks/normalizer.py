@@ -10,7 +10,8 @@ accurate.
 Speed: forward plus backward (gradient with respect to z), batch 256, float32,
 one thread, against the paper-style MLP normaliser (3->64->64->1, tanh), timed
 side by side in interleaved blocks (best block per candidate). Target: ratio
-<= 1.0.
+<= 1.0. Also the float32 table evaluation alone (value and gradient, no
+autograd), by the C++ kernel and by the pure-torch fallback.
 
 Run: python benchmarks/normalizer.py [--points 300]
 """
@@ -33,6 +34,7 @@ from reference import (
 
 from bpp import log_normalizer
 from bpp.normalizers import load_shipped_normalizer, paper_mlp
+from bpp.normalizers.chebyshev_table import chebyshev_table
 
 
 def sample_points(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -120,8 +122,13 @@ def main() -> None:
         zz = z.clone().requires_grad_(True)
         mlp_normalizer.log_normalizer(zz).sum().backward()
 
+    table = chebyshev_table()
+    candidates = {"ours": ours, "mlp": mlp, "shipped": shipped_mlp, "ours64": ours_float64}
+    candidates["table_torch"] = lambda: table.evaluate_torch(z)
+    if table.native:
+        candidates["table_native"] = lambda: table(z)
     t = best_block_times(
-        {"ours": ours, "mlp": mlp, "shipped": shipped_mlp, "ours64": ours_float64},
+        candidates,
         calls_per_block=40,
         blocks=30,
     )
@@ -132,10 +139,15 @@ def main() -> None:
         ("exact log_normalizer, float32", t["ours"]),
         ("exact log_normalizer, float64", t["ours64"]),
         ("shipped MLPNormalizer, float32", t["shipped"]),
+        ("  table value+grad, torch ops", t["table_torch"]),
     ]
+    if table.native:
+        rows.append(("  table value+grad, C++ kernel", t["table_native"]))
     for name, seconds in rows:
         print(f"  {name:<36} {seconds * 1e6:>9.1f} {seconds / t['mlp']:>8.2f}")
-    print(f"\nratio exact float32 / MLP = {t['ours'] / t['mlp']:.2f} (target <= 1.0)")
+    path = "C++ kernel" if table.native else "pure-torch fallback (no C++ kernel)"
+    print(f"\nfloat32 table path: {path}")
+    print(f"ratio exact float32 / MLP = {t['ours'] / t['mlp']:.2f} (target <= 1.0)")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ import pytest
 import torch
 from reference import log_normalizer_mpmath, log_normalizer_series, log_normalizer_tplquad
 
-from bpp import log_normalizer, second_moments
+from bpp import kernels, log_normalizer, second_moments
 from bpp.normalizers import chebyshev_table
 
 LOG_AREA = math.log(2 * math.pi**2)
@@ -76,6 +76,36 @@ def test_float32_against_mpmath(reference_values):
     assert out.dtype == torch.float32
     err = (out.double() - torch.tensor(reference_values, dtype=torch.float64)).abs()
     assert float(err.max()) <= 2e-6, err
+
+
+def test_float32_torch_path_against_mpmath(reference_values):
+    """The pure-torch table evaluation (the fallback without the C++ kernel) is as accurate."""
+    table = chebyshev_table.chebyshev_table()
+    z = torch.tensor(REFERENCE_POINTS, dtype=torch.float32)
+    inside = table.covers(z)
+    ref = torch.tensor(reference_values, dtype=torch.float64)[inside]
+    value, _ = table.evaluate_torch(z[inside])
+    assert float((value.float().double() - ref).abs().max()) <= 2e-6
+
+
+@pytest.mark.skipif(not kernels.load("chebyshev"), reason="the C++ kernel could not be built")
+def test_native_kernel_matches_torch_evaluation():
+    table = chebyshev_table.chebyshev_table()
+    assert table.native
+    gen = torch.Generator().manual_seed(3)
+    # Log-uniform |z| from 1e-4 to 1e3, ties, both ends, and a batch that is
+    # not a multiple of the kernel's block size.
+    z = -(10 ** (7 * torch.rand(1001, 3, generator=gen) - 4)).clamp(max=1000.0)
+    z = torch.cat([z, torch.tensor([[0.0, 0.0, 0.0], [-1000.0] * 3, [-7.0, -7.0, -7.0]])])
+    value, grad = table(z)
+    ref_value, ref_grad = table.evaluate_torch(z)
+    assert value.dtype == grad.dtype == torch.float32
+    assert value.shape == (1004,) and grad.shape == (1004, 3)
+    assert float((value.double() - ref_value).abs().max()) < 1e-6
+    assert torch.allclose(grad, ref_grad, rtol=2e-6, atol=1e-9)
+    # Non-contiguous input is handled.
+    value_t, _ = table(z.T.contiguous().T)
+    assert torch.equal(value_t, value)
 
 
 def test_float32_beyond_table_uses_quadrature():

@@ -8,10 +8,11 @@ Two evaluation paths, both accurate to their dtype:
 
 * float64 (and any dtype other than float32): the z-adapted quadrature of
   :mod:`bpp.normalizers.quadrature`, about 1e-11 in log N.
-* float32: the Tucker-compressed Chebyshev series of
+* float32 on the CPU: the Tucker-compressed Chebyshev series of
   :mod:`bpp.normalizers.chebyshev_table` (at most about 3e-7 in log N,
-  float32's own rounding of values up to ~10), with rows outside
-  ``[-1000, 0]^3`` sent to the quadrature.
+  float32's own rounding of values up to ~10), evaluated by one fused C++
+  kernel (:mod:`bpp.kernels`) where it builds and by torch operations
+  otherwise, with rows outside ``[-1000, 0]^3`` sent to the quadrature.
 
 Derivatives: ``d log N / dz_i = E[x_i^2]`` (the second moments) comes out of
 the same pass, so a backward costs one multiply. Second derivatives (needed
@@ -67,17 +68,16 @@ def _value_and_grad(z: Tensor, lo: float, hi: float) -> tuple[Tensor, Tensor]:
         return log_n.to(z.dtype), grad.to(z.dtype)
     table = chebyshev_table()
     if lo >= -Z_MAX and hi <= 0.0:
-        log_n, grad = table(z)
-        return log_n.float(), grad
-    log_n = torch.empty(z.shape[0], dtype=torch.float64)
+        return table(z)
+    log_n = torch.empty(z.shape[0])
     grad = torch.empty(z.shape[0], 3)
     inside = table.covers(z)
     if bool(inside.any()):
         log_n[inside], grad[inside] = table(z[inside])
     outside = ~inside
     log_n_out, grad_out, _ = _quadrature(z[outside], hessian=False)
-    log_n[outside], grad[outside] = log_n_out, grad_out.float()
-    return log_n.float(), grad
+    log_n[outside], grad[outside] = log_n_out.float(), grad_out.float()
+    return log_n, grad
 
 
 class _SecondMoments(torch.autograd.Function):

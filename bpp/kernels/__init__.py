@@ -1,0 +1,122 @@
+"""Optional C++ CPU kernels, compiled on first use by ``torch.utils.cpp_extension``.
+
+Two hot paths are a few hundred small torch operations when written in
+Python, and eager PyTorch spends most of their time in per-operation
+overhead rather than arithmetic. Each is one fused loop in C++ here:
+
+* ``chebyshev.cpp``: ``torch.ops.bpp.chebyshev_log_normalizer``, the float32
+  evaluation of log N and its gradient (:mod:`bpp.normalizers.chebyshev_table`);
+* ``kent.cpp``: the Kent rejection sampler (:mod:`bpp.distributions.kent`).
+
+Each kernel is built the first time it is needed (a few seconds, cached under
+``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``; ``make
+setup`` builds them ahead with ``python -m bpp.kernels``). Building needs a
+C++ compiler and ninja (a dependency of the package). Where it fails,
+:func:`load` warns once and returns False, and callers use their pure-torch
+path, which computes the same quantities (the tests compare the two).
+Setting ``BPP_NATIVE=0`` skips the kernels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+import pathlib
+import platform
+import shutil
+import warnings
+from collections.abc import Iterator
+
+__all__ = ["available_kernels", "load"]
+
+_HERE = pathlib.Path(__file__).resolve().parent
+_log = logging.getLogger(__name__)
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def _arch_flags() -> tuple[str, list[str]]:
+    """A name suffix and the compiler flags for this CPU's vector unit.
+
+    AVX-512 (x86-64-v4) or AVX2 with FMA (x86-64-v3) where the CPU has them,
+    else the compiler's default target; the suffix keeps builds for different
+    targets apart in the cache.
+    """
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return "", []
+    flags = _cpu_flags()
+    if {"avx512f", "avx512dq", "avx512bw", "avx512vl"} <= flags:
+        return "_v4", ["-march=x86-64-v4"]
+    if {"avx2", "fma", "bmi2"} <= flags:
+        return "_v3", ["-march=x86-64-v3"]
+    return "", []
+
+
+@contextlib.contextmanager
+def _ninja_on_path() -> Iterator[None]:
+    """Put the ``ninja`` package's binary on PATH while building, if PATH has none.
+
+    torch's builder runs ``ninja`` from PATH; a virtual environment's own
+    ``bin`` is not on PATH when its python is run directly.
+    """
+    if shutil.which("ninja") is not None:
+        yield
+        return
+    try:
+        import ninja
+    except ImportError:
+        yield
+        return
+    old = os.environ.get("PATH", "")
+    os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, old]) if old else ninja.BIN_DIR
+    try:
+        yield
+    finally:
+        os.environ["PATH"] = old
+
+
+def available_kernels() -> list[str]:
+    """Names of the kernels shipped with the package (``bpp/kernels/<name>.cpp``)."""
+    return sorted(path.stem for path in _HERE.glob("*.cpp"))
+
+
+@functools.cache
+def load(name: str) -> bool:
+    """Build (or reuse) and load the kernel ``bpp/kernels/<name>.cpp``; False if unavailable."""
+    if os.environ.get("BPP_NATIVE", "1") == "0":
+        return False
+    suffix, arch = _arch_flags()
+    try:
+        from torch.utils import cpp_extension
+
+        with _ninja_on_path():
+            cpp_extension.load(
+                name=f"bpp_{name}{suffix}",
+                sources=[str(_HERE / f"{name}.cpp")],
+                extra_cflags=["-O3", *arch],
+                is_python_module=False,
+                verbose=False,
+            )
+    except Exception as err:  # any build failure means "use the torch path"
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        warnings.warn(
+            f"bpp: the C++ kernel {name!r} could not be built ({type(err).__name__}: "
+            f"{first_line}); using the slower pure-torch path. Install a C++ compiler "
+            "(g++) and ninja (`pip install ninja`) to enable it.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    _log.debug("loaded C++ kernel %s", name)
+    return True
