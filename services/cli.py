@@ -1,15 +1,17 @@
 """The ``bpp`` command line.
 
 ``bpp train --config configs/wahba_sac_bpp.yaml [--set key=value ...] [--resume | --overwrite]``
-trains in single-process mode (:mod:`services.train`). A bad config, override
-or run directory prints ``bpp: error: ...`` naming the field and exits with
-status 2.
+trains in single-process mode (:mod:`services.train`). ``BPP_<SECTION>__<FIELD>``
+environment variables set config fields too (:mod:`services.config`); ``--set``
+wins over them. A bad config, override, variable or run directory prints
+``bpp: error: ...`` naming the field and exits with status 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 
@@ -36,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config field, e.g. --set sac.batch_size=64 (repeatable)",
+        help="override a config field, e.g. --set sac.batch_size=64 (repeatable; "
+        "wins over BPP_SAC__BATCH_SIZE=64-style environment variables)",
     )
     mode = train.add_mutually_exclusive_group()
     mode.add_argument(
@@ -62,7 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "train":
         try:
-            config = load_config(args.config, args.overrides)
+            config = load_config(args.config, args.overrides, environ=os.environ)
             summary = train(config, resume=args.resume, overwrite=args.overwrite)
         except ConfigError as err:
             print(f"bpp: error: {err}", file=sys.stderr)

@@ -11,6 +11,13 @@ and what it allows::
 
 Override values are parsed as YAML scalars or flow collections
 (``sac.net.hidden=[64,64]``, ``env.action_mode=delta``).
+
+Environment variables are a third view of the same fields:
+``BPP_<SECTION>__<FIELD>=value`` (``BPP_SAC__BATCH_SIZE=64``, ``BPP_SEED=3``),
+as in pydantic-settings. Precedence is YAML file < environment < ``--set``.
+Variables whose first part is not a :class:`RunConfig` field (such as
+``BPP_NATIVE``, read by :mod:`bpp.kernels`) are not config and are left
+alone; a wrong key below a real section is an error like any override.
 """
 
 from __future__ import annotations
@@ -27,7 +34,18 @@ from bpp.algos import PPOConfig, SACConfig
 from bpp.distributions.heads import HEAD_KINDS
 from envs import WAHBA, EnvConfig
 
-__all__ = ["ConfigError", "HeadConfig", "RunConfig", "apply_overrides", "load_config"]
+__all__ = [
+    "ConfigError",
+    "HeadConfig",
+    "RunConfig",
+    "apply_overrides",
+    "env_overrides",
+    "load_config",
+]
+
+#: Prefix and nesting delimiter of config environment variables.
+ENV_PREFIX = "BPP_"
+ENV_NESTING = "__"
 
 HeadKind = Literal[HEAD_KINDS]  # type: ignore[valid-type]
 
@@ -219,6 +237,24 @@ def apply_overrides(
     return out
 
 
+def env_overrides(environ: Mapping[str, str], model: type[BaseModel] = RunConfig) -> list[str]:
+    """The ``key=value`` overrides that ``BPP_*`` variables in ``environ`` spell.
+
+    ``BPP_SAC__NET__HIDDEN=[64,64]`` becomes ``sac.net.hidden=[64,64]``
+    (names are case-insensitive). Only variables whose first part names a
+    field of ``model`` count; the rest are ignored. Sorted by key, so the
+    result does not depend on the environment's order.
+    """
+    out = []
+    for name, value in sorted(environ.items()):
+        if not name.upper().startswith(ENV_PREFIX):
+            continue
+        parts = name[len(ENV_PREFIX) :].lower().split(ENV_NESTING)
+        if parts[0] in model.model_fields:
+            out.append(f"{'.'.join(parts)}={value}")
+    return out
+
+
 def _deep_copy(data: Mapping[str, Any]) -> dict[str, Any]:
     return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in data.items()}
 
@@ -231,11 +267,18 @@ def validate_config(data: Mapping[str, Any]) -> RunConfig:
         raise ConfigError(_format_validation_error(err, RunConfig)) from None
 
 
-def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunConfig:
-    """Read a YAML run config (or the defaults when ``path`` is None) and apply ``overrides``.
+def load_config(
+    path: str | Path | None,
+    overrides: Sequence[str] = (),
+    environ: Mapping[str, str] | None = None,
+) -> RunConfig:
+    """Read a YAML run config (or the defaults when ``path`` is None) and apply overrides.
 
-    Raises :class:`ConfigError` for a missing or malformed file, an unknown
-    key, or a value the field does not allow (the message names the field).
+    ``environ`` (e.g. ``os.environ``; default: none) supplies ``BPP_*``
+    variables (:func:`env_overrides`), applied before ``overrides``, so that
+    an explicit ``--set`` wins. Raises :class:`ConfigError` for a missing or
+    malformed file, an unknown key, or a value the field does not allow (the
+    message names the field, and for a variable, the variable).
     """
     data: Any = {}
     if path is not None:
@@ -250,4 +293,12 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunCo
             raise ConfigError(
                 f"config file {str(p)!r} must hold a mapping, got {type(data).__name__}"
             )
+    if environ is not None:
+        for item in env_overrides(environ):
+            key = item.partition("=")[0]
+            variable = ENV_PREFIX + key.upper().replace(".", ENV_NESTING)
+            try:
+                data = apply_overrides(data, [item])
+            except ConfigError as err:
+                raise ConfigError(f"environment variable {variable}: {err}") from None
     return validate_config(apply_overrides(data, overrides))

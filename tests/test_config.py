@@ -95,3 +95,32 @@ def test_cli_prints_the_error_and_exits_2(tmp_path, capsys):
     assert err.startswith("bpp: error:") and "total_steps" in err
     assert main(["train", "--config", str(path), "--set", "nosuchkey=1"]) == 2
     assert "nosuchkey" in capsys.readouterr().err
+
+
+def test_environment_variables_set_fields_below_set_overrides():
+    environ = {
+        "BPP_SAC__BATCH_SIZE": "64",
+        "bpp_sac__net__hidden": "[32,32]",  # names are case-insensitive
+        "BPP_SEED": "7",
+        "BPP_NATIVE": "0",  # not a config field: left to bpp.kernels
+        "HOME": "/root",
+    }
+    config = load_config(CONFIGS[0], ["seed=9"], environ=environ)
+    assert config.sac.batch_size == 64
+    assert config.sac.net.hidden == (32, 32)
+    assert config.seed == 9  # --set wins over the environment
+    assert load_config(None, environ=environ).seed == 7
+    assert load_config(None).seed == 0  # no environment unless one is passed
+
+
+def test_bad_environment_variable_names_the_variable():
+    with pytest.raises(ConfigError, match=r"BPP_SAC__LERNING_RATE.*allowed under sac"):
+        load_config(None, environ={"BPP_SAC__LERNING_RATE": "1e-3"})
+    with pytest.raises(ConfigError, match=r"sac\.batch_size"):
+        load_config(None, environ={"BPP_SAC__BATCH_SIZE": "-1"})
+
+
+def test_cli_reads_environment_variables(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("BPP_TOTAL_STEPS", "-5")
+    assert main(["train", "--config", str(CONFIGS[0])]) == 2
+    assert "total_steps" in capsys.readouterr().err
