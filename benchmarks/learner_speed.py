@@ -7,6 +7,8 @@
   rollout, minibatch 64, diagonal Gaussian with a state-independent log-std),
   for SB3's default 64x64 tanh network and for 256x256.
 
+  Beside them, the rate of an update that did nothing but its 16 products of
+  256x256 matrices: the bound for any implementation of the same maths.
 - Head cost: our SAC update with the GPP rotation head (squashed 4-D
   Gaussian, 8 params) beside the BPP head (Bingham, 19 params), same network.
 
@@ -58,7 +60,17 @@ def sb3_quiet(model) -> None:
     model.set_logger(configure(folder=None, format_strings=[]))
 
 
-def bench_sac(data: dict[str, np.ndarray], steps: int, trials: int) -> tuple[float, float]:
+#: Products of 256x256 by 256x256 matrices in one SAC update at hidden 256,
+#: batch 256, two critics: 6 critic forwards (online at (s, a) and (s, a~),
+#: target at (s', a'), per critic), 4 for the critic loss's backward (dW, dX
+#: of the middle layer, per critic), 2 for the actor loss's backward through
+#: the critics (dX only), 2 actor forwards (s and s') and 2 for the actor's
+#: backward. The rest of the layers are 3 or 1 wide.
+SAC_GEMMS = 16
+
+
+def bench_sac(data: dict[str, np.ndarray], steps: int, trials: int) -> tuple[float, float, float]:
+    """Median updates/s: ours, SB3's, and an update that did nothing but its 16 GEMMs."""
     from stable_baselines3 import SAC as SB3SAC
 
     env = gym.make("Pendulum-v1")
@@ -80,15 +92,26 @@ def bench_sac(data: dict[str, np.ndarray], steps: int, trials: int) -> tuple[flo
     ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
     ours.add({**data, "action": 2.0 * data["action"]})
 
+    a, b = torch.randn(256, 256), torch.randn(256, 256)
+
+    def gemms_only() -> None:
+        for _ in range(steps * SAC_GEMMS):
+            torch.mm(a, b)
+
     theirs.train(gradient_steps=20, batch_size=256)
     ours.train(20)
-    rates_theirs, rates_ours = [], []
+    rates_theirs, rates_ours, rates_floor = [], [], []
     for _ in range(trials):
         rates_theirs.append(
             steps / timed(lambda: theirs.train(gradient_steps=steps, batch_size=256))
         )
         rates_ours.append(steps / timed(lambda: ours.train(steps)))
-    return statistics.median(rates_ours), statistics.median(rates_theirs)
+        rates_floor.append(steps / timed(gemms_only))
+    return (
+        statistics.median(rates_ours),
+        statistics.median(rates_theirs),
+        statistics.median(rates_floor),
+    )
 
 
 def bench_ppo(
@@ -171,10 +194,14 @@ def main() -> None:
     data = random_transitions(np.random.default_rng(0), N_DATA)
 
     print(f"threads={args.threads} trials={args.trials} (medians)")
-    ours, theirs = bench_sac(data, args.sac_steps, args.trials)
+    ours, theirs, floor = bench_sac(data, args.sac_steps, args.trials)
     print(
         f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
         f"   ratio {ours / theirs:5.2f}x"
+    )
+    print(
+        f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "
+        f"{floor:6.1f} updates/s = {floor / theirs:4.2f}x SB3"
     )
     for hidden in ((64, 64), (256, 256)):
         ours, theirs = bench_ppo(data, hidden, args.trials)
