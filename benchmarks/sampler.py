@@ -12,6 +12,12 @@ given ``Bingham``. Two baselines, measured in the same run:
 Target: <= 3x the envelope's cost at B = 4096. Acceptance rates are the exact
 expectations, checked against the proposal counts.
 
+``ours`` is ``sample()``; ``rsample`` is ``rsample()`` from parameters that
+require grad (the sampler plus the differentiable rebuild of ``x = M w`` from
+the accepted noise), forward only. The first line says which sampler ran: the
+C++ kernel ``bpp/kernels/kent.cpp`` where it builds, else the pure-torch path
+(also with ``BPP_NATIVE=0``).
+
 Run: python benchmarks/sampler.py [--threads 1]
 """
 
@@ -22,7 +28,7 @@ import argparse
 import torch
 from timing import best_block_times
 
-from bpp import Bingham
+from bpp import Bingham, kernels
 
 
 def parameters(batch: int, concentration: str, gen: torch.Generator) -> torch.Tensor:
@@ -39,19 +45,26 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
-    print(f"threads={args.threads}, float32, one sample per row")
+    path = "C++ kernel (bpp/kernels/kent.cpp)" if kernels.load("kent") else "pure torch"
+    print(f"threads={args.threads}, float32, one sample per row, sampler: {path}")
     header = (
         f"{'z':>13} {'batch':>6} {'ours /s':>11} {'randn /s':>12} {'Normal /s':>11} "
-        f"{'vs randn':>9} {'vs Normal':>10} {'acceptance':>11} {'measured':>9}"
+        f"{'vs randn':>9} {'vs Normal':>10} {'rsample /s':>11} {'rs vs Normal':>13} "
+        f"{'acceptance':>11} {'measured':>9}"
     )
     print(header)
     print("-" * len(header))
     for concentration in ("policy-like", "concentrated"):
         for batch in (1, 256, 4096):
-            dist = Bingham.from_vector(parameters(batch, concentration, gen), validate_args=False)
+            v = parameters(batch, concentration, gen)
+            dist = Bingham.from_vector(v, validate_args=False)
+            dist_grad = Bingham.from_vector(v.clone().requires_grad_(True), validate_args=False)
 
             def ours(dist=dist):
                 return dist.sample()
+
+            def ours_rsample(dist=dist_grad):
+                return dist.rsample()
 
             def envelope(batch=batch):
                 g = torch.randn(batch, 4)
@@ -65,7 +78,8 @@ def main() -> None:
 
             calls = max(5, 2000 // batch)
             t = best_block_times(
-                {"ours": ours, "envelope": envelope, "normal": gaussian}, calls_per_block=calls
+                {"ours": ours, "rsample": ours_rsample, "envelope": envelope, "normal": gaussian},
+                calls_per_block=calls,
             )
             _, counts = dist.sample_with_proposal_counts((max(1, 20000 // batch),))
             expected = float(dist.acceptance_rate.mean())
@@ -74,6 +88,7 @@ def main() -> None:
                 f"{concentration:>13} {batch:>6} {batch / t['ours']:>11,.0f} "
                 f"{batch / t['envelope']:>12,.0f} {batch / t['normal']:>11,.0f} "
                 f"{t['ours'] / t['envelope']:>9.2f} {t['ours'] / t['normal']:>10.2f} "
+                f"{batch / t['rsample']:>11,.0f} {t['rsample'] / t['normal']:>13.2f} "
                 f"{expected:>11.3f} {measured:>9.3f}"
             )
 

@@ -88,7 +88,10 @@ def test_float32_torch_path_against_mpmath(reference_values):
     assert float((value.float().double() - ref).abs().max()) <= 2e-6
 
 
-@pytest.mark.skipif(not kernels.load("chebyshev"), reason="the C++ kernel could not be built")
+@pytest.mark.skipif(
+    not kernels.load("chebyshev"),
+    reason="the C++ kernel is unavailable (BPP_NATIVE=0, or no compiler)",
+)
 def test_native_kernel_matches_torch_evaluation():
     table = chebyshev_table.chebyshev_table()
     assert table.native

@@ -280,14 +280,12 @@ class Bingham(Distribution):
     def _rsample(self, sample_shape: torch.Size | tuple[int, ...]) -> tuple[Tensor, Tensor]:
         shape = self._extended_shape(sample_shape)
         z = self.z.expand(*shape[:-1], 3).reshape(-1, 3)
-        b = self.envelope_b.clamp(min=1e-6, max=4.0).expand(shape[:-1]).reshape(-1)
-        eps, proposals = kent.sample_standard_normals(z.detach(), b)
-        w = kent.propose_directions(eps, z, b)  # (4, n), component-first
+        b = self.envelope_b.clamp(min=1e-6, max=4.0).to(z.dtype).expand(shape[:-1]).reshape(-1)
         M = self.M.expand(*shape[:-1], 4, 4).reshape(-1, 4, 4)
-        # x = M w as four scaled columns: cheaper than a batch of 4x4 matvecs.
-        x = M[:, :, 0] * w[0, :, None]
-        for j in range(1, 4):
-            x = x + M[:, :, j] * w[j, :, None]
+        x, eps, proposals = kent.sample(z.detach(), b, M.detach())
+        if torch.is_grad_enabled() and (z.requires_grad or M.requires_grad):
+            # Rebuild x = M w from the accepted noise, differentiably (class docstring).
+            x = kent.rotate(M, kent.propose_directions(eps, z, b))
         return x.reshape(shape), proposals.reshape(shape[:-1])
 
     def expand(self, batch_shape: torch.Size | tuple[int, ...], _instance=None) -> Bingham:

@@ -16,6 +16,11 @@ in ``[1, 4]`` (the left side exceeds 1 at ``b = 1`` and is at most 1 at
 The expected acceptance rate is known exactly:
 
     P(accept) = N(z) / (M*(b) * 2 pi^2 * prod_i (1 + 2 lambda_i / b)^{-1/2}).
+
+On CPU float32/float64 tensors the solve and the sampler run as fused C++
+loops (``bpp/kernels/kent.cpp``, :func:`bpp.kernels.load`) where the kernel
+can be built; the torch code here is the fallback and the reference the tests
+compare it with.
 """
 
 from __future__ import annotations
@@ -25,10 +30,22 @@ import math
 import torch
 from torch import Tensor
 
+from bpp import kernels
+
 LOG_SURFACE_AREA = math.log(2.0 * math.pi**2)
 #: Proposal rounds before the sampler gives up with an error (the last ones
 #: propose 64 per row, so a valid envelope never gets near this).
 MAX_ROUNDS = 40
+
+
+def native_available(*tensors: Tensor) -> bool:
+    """Whether the C++ kernel takes these tensors: CPU, one float32/float64 dtype, kernel built."""
+    dtype = tensors[0].dtype
+    return (
+        (dtype is torch.float32 or dtype is torch.float64)
+        and all(t.is_cpu and t.dtype is dtype for t in tensors)
+        and kernels.load("kent")
+    )
 
 
 def optimal_envelope_b(z: Tensor) -> Tensor:
@@ -44,6 +61,9 @@ def optimal_envelope_b(z: Tensor) -> Tensor:
     A fixed count keeps the solve free of host synchronisation. Not
     differentiable: the envelope is a sampling device, not part of the model.
     """
+    if native_available(z):
+        flat = torch.ops.bpp.kent_envelope_b(z.detach().reshape(-1, 3))
+        return flat.reshape(z.shape[:-1])
     iterations = 3 if z.dtype == torch.float32 else 4
     with torch.no_grad():
         # Component-first layout: reductions over a leading axis of 3 are fast.
@@ -79,6 +99,41 @@ def propose_directions(eps: Tensor, z: Tensor, b: Tensor) -> Tensor:
     """
     y = torch.cat([eps[:3] * torch.rsqrt(1.0 - 2.0 * z.T / b), eps[3:]], dim=0)
     return y * torch.rsqrt((y * y).sum(0))
+
+
+def rotate(M: Tensor, w: Tensor) -> Tensor:
+    """``x = M w`` for ``M`` ``(n, 4, 4)`` and component-first ``w`` ``(4, n)``: ``(n, 4)``."""
+    # Four scaled columns: cheaper than a batch of 4x4 matvecs.
+    x = M[:, :, 0] * w[0, :, None]
+    for j in range(1, 4):
+        x = x + M[:, :, j] * w[j, :, None]
+    return x
+
+
+def sample(
+    z: Tensor, b: Tensor, M: Tensor, generator: torch.Generator | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """One Bingham sample per row: ``x`` ``(n, 4)``, noise ``eps`` ``(4, n)``, proposals ``(n,)``.
+
+    ``z`` ``(n, 3)``, ``b`` ``(n,)`` and ``M`` ``(n, 4, 4)``; no gradient.
+    ``x = M w`` with ``w = propose_directions(eps, z, b)``, so ``eps`` lets a
+    caller rebuild ``x`` differentiably (only its direction matters).
+
+    Uses the C++ kernel where :func:`native_available`, else
+    :func:`sample_standard_normals`; both are exact and raise
+    ``RuntimeError`` ("no accepted proposal") for rows whose envelope never
+    accepts. The kernel gives each pending row one proposal per round while
+    many are pending, so almost no proposal is drawn in vain, and takes the
+    accept test's uniform from the proposal's own length: ``|eps|^2 / 2`` is
+    Gamma(2, 1) and independent of the direction, so ``u = exp(-t) (1 + t)``
+    is uniform and independent of ``w``. The accepted ``eps`` is then not
+    ``chi_4``-distributed in length, which nothing downstream uses.
+    """
+    if native_available(z, b, M):
+        return torch.ops.bpp.kent_sample(z.detach(), b.detach(), M.detach(), generator)
+    with torch.no_grad():
+        eps, proposals = sample_standard_normals(z, b, generator)
+        return rotate(M, propose_directions(eps, z, b)), eps, proposals
 
 
 def sample_standard_normals(
