@@ -14,6 +14,8 @@
 // and float32 there would cost about 1e-5 in log N); results are float32.
 // Points are processed in blocks of P, each quantity a vector of P lanes
 // (GCC/Clang vector extensions), so that all arithmetic is SIMD across points.
+// The caller (ChebyshevTable) passes only points inside the covered range
+// [-Z_MAX, 0]^3, where |x_i| <= 1 and the recurrence is stable.
 
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -35,7 +37,7 @@ constexpr int P = 8;
 constexpr int P = 4;
 #endif
 
-// P points' values of one quantity, one SIMD register (or two) wide.
+// P points' values of one quantity, one SIMD register wide.
 typedef double Block __attribute__((vector_size(P * sizeof(double))));
 
 std::tuple<at::Tensor, at::Tensor> chebyshev_log_normalizer(
@@ -77,8 +79,8 @@ std::tuple<at::Tensor, at::Tensor> chebyshev_log_normalizer(
     for (int i = 0; i < 3; ++i) {
       Block x;
       std::memcpy(&x, xs[i], sizeof(Block));
-      Block t_prev = x - x + 1.0;  // T_0
-      Block t_cur = x;             // T_1
+      Block t_prev = Block{} + 1.0;  // T_0
+      Block t_cur = x;               // T_1
       for (int c = 0; c < 2 * R; ++c) ad[i][c] = F[c] * t_prev;
       for (int k = 1; k < K; ++k) {
         const double* Fk = F + k * 2 * R;
@@ -115,8 +117,8 @@ std::tuple<at::Tensor, at::Tensor> chebyshev_log_normalizer(
       v += a0[r] * q[r];
       g0 += a0[R + r] * q[r];
     }
-    Block g1 = a0[0] - a0[0];
-    Block g2 = g1;
+    Block g1 = {};
+    Block g2 = {};
     for (int s = 0; s < R; ++s)
       for (int t = 0; t < R; ++t) {
         g1 += h[s * R + t] * a1[R + s] * a2[t];
