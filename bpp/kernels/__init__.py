@@ -91,10 +91,24 @@ def available_kernels() -> list[str]:
     return sorted(path.stem for path in _HERE.glob("*.cpp"))
 
 
+def _warn_unavailable(name: str, why: str) -> None:
+    warnings.warn(
+        f"bpp: the C++ kernel {name!r} is unavailable ({why}); using the slower pure-torch "
+        "path. Install a C++ compiler (Debian: `apt-get install g++`) and ninja "
+        "(`pip install ninja`) to enable it.",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
 @functools.cache
 def load(name: str) -> bool:
     """Build (or reuse) and load the kernel ``bpp/kernels/<name>.cpp``; False if unavailable."""
     if os.environ.get("BPP_NATIVE", "1") == "0":
+        return False
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH")
         return False
     suffix, arch = _arch_flags()
     try:
@@ -109,14 +123,10 @@ def load(name: str) -> bool:
                 verbose=False,
             )
     except Exception as err:  # any build failure means "use the torch path"
-        first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
-        warnings.warn(
-            f"bpp: the C++ kernel {name!r} could not be built ({type(err).__name__}: "
-            f"{first_line}); using the slower pure-torch path. Install a C++ compiler "
-            "(g++) and ninja (`pip install ninja`) to enable it.",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+        # The first compiler diagnostic says more than torch's summary line.
+        lines = str(err).strip().splitlines() or [""]
+        detail = next((line for line in lines if "error:" in line), lines[0])
+        _warn_unavailable(name, f"{type(err).__name__}: {detail.strip()[:300]}")
         return False
     _log.debug("loaded C++ kernel %s", name)
     return True
