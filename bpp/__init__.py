@@ -1,8 +1,10 @@
 """bpp: the Bingham Policy Parameterization for rotation actions.
 
-The library is pure torch: distributions over rotations and poses, their exact
-normaliser, networks, and the SAC/PPO algorithms. It imports neither the
-environments (``envs``) nor the running service (``services``).
+The library is torch: distributions over rotations and poses, their exact
+normaliser, networks, and the SAC/PPO algorithms, with two hot paths also as
+optional C++ CPU kernels built by torch's extension tool (:mod:`bpp.kernels`;
+pure torch where they cannot be built). It imports neither the environments
+(``envs``) nor the running service (``services``).
 """
 
 from bpp.distributions.bingham import Bingham
