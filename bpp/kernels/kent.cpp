@@ -106,7 +106,7 @@ inline Simd<float>::V exp_lanes(Simd<float>::V x) {
   p = p * r + 1.0f;
   p = p * r + 1.0f;
   const I bits = (__builtin_convertvector(n, I) + 127) << 23;
-  const V result = p * reinterpret_cast<const V&>(bits);
+  const V result = p * __builtin_bit_cast(V, bits);
   return tiny ? splat<V>(0.0f) : (huge ? splat<V>(INFINITY) : result);
 }
 
@@ -129,7 +129,7 @@ inline Simd<double>::V exp_lanes(Simd<double>::V x) {
   V p = splat<V>(c[0]);
   for (int k = 1; k < 14; ++k) p = p * r + c[k];
   const I bits = (__builtin_convertvector(n, I) + 1023) << 52;
-  const V result = p * reinterpret_cast<const V&>(bits);
+  const V result = p * __builtin_bit_cast(V, bits);
   return tiny ? splat<V>(0.0) : (huge ? splat<V>(double(INFINITY)) : result);
 }
 
@@ -163,8 +163,8 @@ inline Simd<double>::V reciprocal(Simd<double>::V x) {
 
 template <int steps>
 inline Simd<float>::V rsqrt(Simd<float>::V x) {
-  typedef Simd<float>::V V;
 #if defined(__AVX512F__)
+  typedef Simd<float>::V V;
   V r = reinterpret_cast<V>(_mm512_rsqrt14_ps(reinterpret_cast<__m512>(x)));
   for (int s = 0; s < steps; ++s) r = r * (1.5f - 0.5f * x * r * r);
   return r;
@@ -176,8 +176,8 @@ inline Simd<float>::V rsqrt(Simd<float>::V x) {
 
 template <int steps>
 inline Simd<double>::V rsqrt(Simd<double>::V x) {
-  typedef Simd<double>::V V;
 #if defined(__AVX512F__)
+  typedef Simd<double>::V V;
   V r = reinterpret_cast<V>(_mm512_rsqrt14_pd(reinterpret_cast<__m512d>(x)));
   for (int s = 0; s < steps; ++s) r = r * (1.5 - 0.5 * x * r * r);
   return r;
