@@ -17,7 +17,7 @@ so a symmetric Tucker factorisation
 keeps about 2e-7 accuracy in log N with K = 32 and R = 10. Evaluating it is a handful
 of small matrix products, and the gradient comes from the same Chebyshev
 features through the exact differentiation matrix of the series. The C++
-kernel ``bpp/kernels/chebyshev.cpp`` does all of it in one pass (about 3.5x
+kernel ``bpp/kernels/chebyshev.cpp`` does all of it in one pass (about 3x
 faster than the torch operations at batch 256, which are the fallback).
 
 The expansion is built on first use from the exact quadrature (the sorted
