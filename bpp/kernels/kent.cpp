@@ -137,52 +137,40 @@ inline Simd<double>::V exp_lanes(Simd<double>::V x) {
 // hardware estimate and Newton-Raphson steps (each doubles the bits: `steps`
 // = 1 gives 2^-28, enough for float; 2 give 2^-56 for double), a fraction of
 // the cost of a division or square root. Elsewhere: plain division and sqrt.
-template <int steps>
-inline Simd<float>::V reciprocal(Simd<float>::V x) {
 #if defined(__AVX512F__)
-  typedef Simd<float>::V V;
-  V r = reinterpret_cast<V>(_mm512_rcp14_ps(reinterpret_cast<__m512>(x)));
-  for (int s = 0; s < steps; ++s) r = r * (2.0f - x * r);
+inline Simd<float>::V reciprocal_estimate(Simd<float>::V x) {
+  return reinterpret_cast<Simd<float>::V>(_mm512_rcp14_ps(reinterpret_cast<__m512>(x)));
+}
+inline Simd<double>::V reciprocal_estimate(Simd<double>::V x) {
+  return reinterpret_cast<Simd<double>::V>(_mm512_rcp14_pd(reinterpret_cast<__m512d>(x)));
+}
+inline Simd<float>::V rsqrt_estimate(Simd<float>::V x) {
+  return reinterpret_cast<Simd<float>::V>(_mm512_rsqrt14_ps(reinterpret_cast<__m512>(x)));
+}
+inline Simd<double>::V rsqrt_estimate(Simd<double>::V x) {
+  return reinterpret_cast<Simd<double>::V>(_mm512_rsqrt14_pd(reinterpret_cast<__m512d>(x)));
+}
+#endif
+
+template <int steps, typename V>
+inline V reciprocal(V x) {
+#if defined(__AVX512F__)
+  V r = reciprocal_estimate(x);
+  for (int s = 0; s < steps; ++s) r = r * (2 - x * r);
   return r;
 #else
-  return 1.0f / x;
+  return 1 / x;
 #endif
 }
 
-template <int steps>
-inline Simd<double>::V reciprocal(Simd<double>::V x) {
+template <int steps, typename V>
+inline V rsqrt(V x) {
 #if defined(__AVX512F__)
-  typedef Simd<double>::V V;
-  V r = reinterpret_cast<V>(_mm512_rcp14_pd(reinterpret_cast<__m512d>(x)));
-  for (int s = 0; s < steps; ++s) r = r * (2.0 - x * r);
-  return r;
-#else
-  return 1.0 / x;
-#endif
-}
-
-template <int steps>
-inline Simd<float>::V rsqrt(Simd<float>::V x) {
-#if defined(__AVX512F__)
-  typedef Simd<float>::V V;
-  V r = reinterpret_cast<V>(_mm512_rsqrt14_ps(reinterpret_cast<__m512>(x)));
-  for (int s = 0; s < steps; ++s) r = r * (1.5f - 0.5f * x * r * r);
-  return r;
-#else
-  for (int p = 0; p < Simd<float>::W; ++p) x[p] = 1.0f / std::sqrt(x[p]);
-  return x;
-#endif
-}
-
-template <int steps>
-inline Simd<double>::V rsqrt(Simd<double>::V x) {
-#if defined(__AVX512F__)
-  typedef Simd<double>::V V;
-  V r = reinterpret_cast<V>(_mm512_rsqrt14_pd(reinterpret_cast<__m512d>(x)));
+  V r = rsqrt_estimate(x);
   for (int s = 0; s < steps; ++s) r = r * (1.5 - 0.5 * x * r * r);
   return r;
 #else
-  for (int p = 0; p < Simd<double>::W; ++p) x[p] = 1.0 / std::sqrt(x[p]);
+  for (int p = 0; p < int(sizeof(V) / sizeof(x[0])); ++p) x[p] = 1 / std::sqrt(x[p]);
   return x;
 #endif
 }
