@@ -87,50 +87,46 @@ inline void store(T* p, const V& v) {
 // degree 13 in double: 4e-18), times 2^n built in the exponent bits. Below
 // the smallest normal result (x < -87 in float, -708 in double) it returns
 // 0, above the largest (x > 88, 709) infinity. NaN propagates.
-inline Simd<float>::V exp_lanes(Simd<float>::V x) {
-  typedef Simd<float>::V V;
-  typedef Simd<float>::I I;
-  const I tiny = x < -87.0f;
-  const I huge = x > 88.0f;
-  x = tiny ? splat<V>(-87.0f) : x;
-  x = huge ? splat<V>(88.0f) : x;
-  const V magic = splat<V>(12582912.0f);  // 1.5 * 2^23: adding it rounds to an integer
-  const V n = (x * 1.44269504088896341f + magic) - magic;
-  const V r = (x - n * 0.693145751953125f) - n * 1.428606765330187e-06f;
-  V p = splat<V>(1.0f / 5040.0f);
-  p = p * r + 1.0f / 720.0f;
-  p = p * r + 1.0f / 120.0f;
-  p = p * r + 1.0f / 24.0f;
-  p = p * r + 1.0f / 6.0f;
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
-  const I bits = (__builtin_convertvector(n, I) + 127) << 23;
-  const V result = p * __builtin_bit_cast(V, bits);
-  return tiny ? splat<V>(0.0f) : (huge ? splat<V>(INFINITY) : result);
-}
+template <typename T>
+struct ExpConstants;
+template <>
+struct ExpConstants<float> {
+  static constexpr float lowest = -87.0f, highest = 88.0f;
+  static constexpr float magic = 12582912.0f;  // 1.5 * 2^23: adding it rounds to an integer
+  static constexpr float log2e = 1.44269504088896341f;
+  static constexpr float ln2_hi = 0.693145751953125f, ln2_lo = 1.428606765330187e-06f;
+  static constexpr int degree = 7, bias = 127, mantissa_bits = 23;
+};
+template <>
+struct ExpConstants<double> {
+  static constexpr double lowest = -708.0, highest = 709.0;
+  static constexpr double magic = 6755399441055744.0;  // 1.5 * 2^52
+  static constexpr double log2e = 1.4426950408889634074;
+  static constexpr double ln2_hi = 6.93147180369123816490e-01;
+  static constexpr double ln2_lo = 1.90821492927058770002e-10;
+  static constexpr int degree = 13, bias = 1023, mantissa_bits = 52;
+};
 
-inline Simd<double>::V exp_lanes(Simd<double>::V x) {
-  typedef Simd<double>::V V;
-  typedef Simd<double>::I I;
-  const I tiny = x < -708.0;
-  const I huge = x > 709.0;
-  x = tiny ? splat<V>(-708.0) : x;
-  x = huge ? splat<V>(709.0) : x;
-  const V magic = splat<V>(6755399441055744.0);  // 1.5 * 2^52
-  const V n = (x * 1.4426950408889634074 + magic) - magic;
-  const V r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
-  // Taylor coefficients 1/k!, k = 13 .. 0.
-  static constexpr double c[14] = {
-      1.0 / 6227020800.0, 1.0 / 479001600.0, 1.0 / 39916800.0, 1.0 / 3628800.0,
-      1.0 / 362880.0,     1.0 / 40320.0,     1.0 / 5040.0,     1.0 / 720.0,
-      1.0 / 120.0,        1.0 / 24.0,        1.0 / 6.0,        0.5,
-      1.0,                1.0};
-  V p = splat<V>(c[0]);
-  for (int k = 1; k < 14; ++k) p = p * r + c[k];
-  const I bits = (__builtin_convertvector(n, I) + 1023) << 52;
+constexpr int64_t factorial(int k) { return k <= 1 ? 1 : k * factorial(k - 1); }
+
+template <typename T>
+inline typename Simd<T>::V exp_lanes(typename Simd<T>::V x) {
+  typedef typename Simd<T>::V V;
+  typedef typename Simd<T>::I I;
+  typedef ExpConstants<T> C;
+  const I tiny = x < C::lowest;
+  const I huge = x > C::highest;
+  x = tiny ? splat<V>(C::lowest) : x;
+  x = huge ? splat<V>(C::highest) : x;
+  const V magic = splat<V>(C::magic);
+  const V n = (x * C::log2e + magic) - magic;
+  const V r = (x - n * C::ln2_hi) - n * C::ln2_lo;
+  // Horner in 1/k!, k = degree .. 0 (each k! is exact in T).
+  V p = splat<V>(T(1) / T(factorial(C::degree)));
+  for (int k = C::degree - 1; k >= 0; --k) p = p * r + T(1) / T(factorial(k));
+  const I bits = (__builtin_convertvector(n, I) + C::bias) << C::mantissa_bits;
   const V result = p * __builtin_bit_cast(V, bits);
-  return tiny ? splat<V>(0.0) : (huge ? splat<V>(double(INFINITY)) : result);
+  return tiny ? splat<V>(T(0)) : (huge ? splat<V>(T(INFINITY)) : result);
 }
 
 // 1/x and 1/sqrt(x) for positive finite x, lane-wise. On AVX-512: the 14-bit
@@ -497,7 +493,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_rows(
     // below exp(88) <= exp(q) for any q below 1e19.)
     const V root = load<V>(&cst[6 * len + i]) + T(0.5) * quad;
     const V t = T(0.5) * ((e0 * e0 + e1 * e1) + (e2 * e2 + e3 * e3));
-    const V lhs = (T(1) + t) * exp_lanes(quad - t - load<V>(&cst[7 * len + i]));
+    const V lhs = (T(1) + t) * exp_lanes<T>(quad - t - load<V>(&cst[7 * len + i]));
     return less_mask(lhs, root * root);
   };
 
