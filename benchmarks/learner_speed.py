@@ -2,18 +2,18 @@
 
 - SAC: gradient steps per second (batch 256, 256x256 ReLU actor and twin
   critics, squashed Gaussian head), on a replay buffer of Pendulum-shaped
-  random transitions (obs 3, action 1).
+  random transitions (obs 3, action 1). Beside them, the rate of an update
+  that did nothing but its 15 products of 256x256 matrices: the bound for
+  any implementation of the same maths.
 - PPO: samples per second through ``train()`` (10 epochs over a 2048-sample
   rollout, minibatch 64, diagonal Gaussian with a state-independent log-std),
   for SB3's default 64x64 tanh network and for 256x256.
-
-  Beside them, the rate of an update that did nothing but its 16 products of
-  256x256 matrices: the bound for any implementation of the same maths.
 - Head cost: our SAC update with the GPP rotation head (squashed 4-D
   Gaussian, 8 params) beside the BPP head (Bingham, 19 params), same network.
 
 Trials alternate between the two implementations so that both see the same
-machine load; the printed rates are medians over trials.
+machine load (for SAC, each trial in a fresh process); the printed rates are
+medians over trials.
 
 Run: ``.venv/bin/python benchmarks/learner_speed.py [--trials 5] [--threads 1]``
 """
@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -63,20 +65,46 @@ def sb3_quiet(model) -> None:
 #: Products of 256x256 by 256x256 matrices in one SAC update at hidden 256,
 #: batch 256, two critics: 6 critic forwards (online at (s, a) and (s, a~),
 #: target at (s', a'), per critic), 4 for the critic loss's backward (dW, dX
-#: of the middle layer, per critic), 2 for the actor loss's backward through
-#: the critics (dX only), 2 actor forwards (s and s') and 2 for the actor's
-#: backward. The rest of the layers are 3 or 1 wide.
-SAC_GEMMS = 16
+#: of the middle layer, per critic), 1 for the actor loss's backward through
+#: the critics (dX only, and each row only through the critic that is its
+#: minimum: 256 rows in all), 2 actor forwards (s and s') and 2 for the
+#: actor's backward. The rest of the layers are 3 or 1 wide.
+SAC_GEMMS = 15
 
 
-def bench_sac(data: dict[str, np.ndarray], steps: int, trials: int) -> tuple[float, float, float]:
-    """Median updates/s: ours, SB3's, and an update that did nothing but its 16 GEMMs."""
+def sac_trial(which: str, steps: int) -> float:
+    """Updates/s of one implementation, built, warmed up and timed in this process.
+
+    ``which`` is ``"ours"``, ``"sb3"`` or ``"gemms"`` (an update that did
+    nothing but its :data:`SAC_GEMMS` products).
+    """
+    data = random_transitions(np.random.default_rng(0), N_DATA)
+    torch.manual_seed(0)
+    if which == "gemms":
+        a, b = torch.randn(256, 256), torch.randn(256, 256)
+
+        def gemms_only() -> None:
+            for _ in range(steps * SAC_GEMMS):
+                torch.mm(a, b)
+
+        torch.mm(a, b)
+        return steps / timed(gemms_only)
+    if which == "ours":
+        # Same actions in env units (Pendulum's box is [-2, 2]).
+        ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
+        ours.add({**data, "action": 2.0 * data["action"]})
+        ours.train(20)
+        return steps / timed(lambda: ours.train(steps))
+    if which != "sb3":
+        raise ValueError(f"unknown SAC trial {which!r}; allowed: 'ours', 'sb3', 'gemms'")
     from stable_baselines3 import SAC as SB3SAC
 
-    env = gym.make("Pendulum-v1")
-    torch.manual_seed(0)
     theirs = SB3SAC(
-        "MlpPolicy", env, batch_size=256, policy_kwargs={"net_arch": [256, 256]}, device="cpu"
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        batch_size=256,
+        policy_kwargs={"net_arch": [256, 256]},
+        device="cpu",
     )
     sb3_quiet(theirs)
     for i in range(N_DATA):
@@ -88,30 +116,28 @@ def bench_sac(data: dict[str, np.ndarray], steps: int, trials: int) -> tuple[flo
             data["terminated"][i : i + 1],
             [{}],
         )
-    # Same actions in env units for ours (Pendulum's box is [-2, 2]).
-    ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
-    ours.add({**data, "action": 2.0 * data["action"]})
-
-    a, b = torch.randn(256, 256), torch.randn(256, 256)
-
-    def gemms_only() -> None:
-        for _ in range(steps * SAC_GEMMS):
-            torch.mm(a, b)
-
     theirs.train(gradient_steps=20, batch_size=256)
-    ours.train(20)
-    rates_theirs, rates_ours, rates_floor = [], [], []
+    return steps / timed(lambda: theirs.train(gradient_steps=steps, batch_size=256))
+
+
+def bench_sac(steps: int, trials: int, threads: int) -> tuple[float, float, float]:
+    """Median updates/s: ours, SB3's, and an update that did nothing but its GEMMs.
+
+    Every trial is a fresh process (this script with ``--sac-trial``), run in
+    turn: in one shared process each learner slowed the other down, by up to
+    20% for ours once SB3 had trained (measured), an effect of the process's
+    history rather than of either implementation.
+    """
+    rates: dict[str, list[float]] = {"ours": [], "sb3": [], "gemms": []}
     for _ in range(trials):
-        rates_theirs.append(
-            steps / timed(lambda: theirs.train(gradient_steps=steps, batch_size=256))
-        )
-        rates_ours.append(steps / timed(lambda: ours.train(steps)))
-        rates_floor.append(steps / timed(gemms_only))
-    return (
-        statistics.median(rates_ours),
-        statistics.median(rates_theirs),
-        statistics.median(rates_floor),
-    )
+        for which, rate in rates.items():
+            command = [sys.executable, __file__, "--sac-trial", which]
+            command += ["--sac-steps", str(steps), "--threads", str(threads)]
+            done = subprocess.run(command, capture_output=True, text=True, check=False)
+            if done.returncode != 0:
+                raise RuntimeError(f"SAC trial {which!r} failed:\n{done.stderr.strip()}")
+            rate.append(float(done.stdout.split()[-1]))
+    return tuple(statistics.median(rates[k]) for k in ("ours", "sb3", "gemms"))  # type: ignore[return-value]
 
 
 def bench_ppo(
@@ -189,12 +215,18 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=5, help="alternating trials per benchmark")
     parser.add_argument("--sac-steps", type=int, default=200, help="SAC gradient steps per trial")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument(
+        "--sac-trial", choices=("ours", "sb3", "gemms"), help="internal: one SAC trial, then exit"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.sac_trial:
+        print(sac_trial(args.sac_trial, args.sac_steps))
+        return
     data = random_transitions(np.random.default_rng(0), N_DATA)
 
     print(f"threads={args.threads} trials={args.trials} (medians)")
-    ours, theirs, floor = bench_sac(data, args.sac_steps, args.trials)
+    ours, theirs, floor = bench_sac(args.sac_steps, args.trials, args.threads)
     print(
         f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
         f"   ratio {ours / theirs:5.2f}x"

@@ -1,7 +1,7 @@
 """bpp: the Bingham Policy Parameterization for rotation actions.
 
 The library is torch: distributions over rotations and poses, their exact
-normaliser, networks, and the SAC/PPO algorithms, with two hot paths also as
+normaliser, networks, and the SAC/PPO algorithms, with three hot paths also as
 optional C++ CPU kernels built by torch's extension tool (:mod:`bpp.kernels`;
 pure torch where they cannot be built). It imports neither the environments
 (``envs``) nor the running service (``services``).

@@ -17,19 +17,23 @@ SB3's order:
 6. Polyak: ``theta' <- (1 - tau) theta' + tau theta`` every ``target_update_interval`` steps.
 
 The maths is SB3's; the speed comes from evaluating the critics as one
-batched ensemble (one matmul per layer for all critics), fused Adam,
+batched ensemble, whose squared-error loss with its gradients and whose
+minimum with its action gradient run on a C++ kernel that keeps a block of
+rows in cache from the forward to the backward pass
+(:meth:`EnsembleCritic.mse_backward`, :meth:`EnsembleCritic.min_q`),
 gradients of the actor loss taken only with respect to the actor (SB3 also
-computes unused critic gradients there), the temperature's Adam step fused
-into the actor's (it is the same Adam; step 2 only needs the pre-update
-value), Adam called through its functional form (:func:`adam_step`), and an
-in-place ``_foreach_lerp_`` for the Polyak update.
+computes unused critic gradients there), fused Adam, the temperature's Adam
+step fused into the actor's (it is the same Adam; step 2 only needs the
+pre-update value), Adam called through its functional form
+(:func:`adam_step`), and an in-place ``_foreach_lerp_`` for the Polyak update.
 
 Measured with ``benchmarks/learner_speed.py`` (one thread, 256x256, batch
-256, shared 2-core development VM): 1.27x to 1.35x SB3's updates/s over three
-runs. An update needs 16 products of 256x256 by 256x256 matrices (SB3: 18),
-about 3.4 ms at the 214 us each measured here, so most of the rest is
-memory-bound elementwise work; ``torch.compile`` of the update measured no
-gain on this machine.
+256, each trial in a fresh process, shared 2-core development VM): 1.55x
+SB3's updates/s with the kernel, 1.35x without (``BPP_NATIVE=0``). The 15
+products of 256x256 matrices an update needs (SB3: 18) alone would run at
+3.3x SB3's rate; most of the rest is elementwise work and per-operation
+overhead of the actor and its head; ``torch.compile`` of the update
+measured no gain on this machine.
 """
 
 from __future__ import annotations
@@ -160,13 +164,43 @@ class EnsembleCritic(nn.Module):
         features = self.encoders[0].features_dim
         self.q = EnsembleMLP(n_critics, features + action_dim, 1, net.hidden, net.activation)
 
+    def features(self, obs: Tensor) -> Tensor:
+        """Encoded observations: ``(B, f)`` shared by the critics, or ``(n, B, f)``."""
+        if self.shared_input:
+            return self.encoders[0](obs)
+        return torch.stack([enc(obs) for enc in self.encoders])
+
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
+        feats = self.features(obs)
+        if not self.shared_input:
+            action = action.expand(self.n_critics, -1, -1)
+        return self.q(torch.cat([feats, action], dim=-1)).squeeze(-1)
+
+    def mse_backward(
+        self, obs: Tensor, action: Tensor, target: Tensor, scale: float
+    ) -> tuple[Tensor, Tensor]:
+        """``L = scale * sum_{i,b} (Q_i(s_b, a_b) - y_b)^2``, with ``dL/dtheta`` into ``.grad``.
+
+        Returns ``(L, Q)`` detached, shapes ``()`` and ``(n, B)``. With shared
+        inputs this is :meth:`EnsembleMLP.mse_backward` (the fused kernel);
+        learned encoders take autograd through them.
+        """
         if self.shared_input:
             x = torch.cat([self.encoders[0](obs), action], dim=-1)
-        else:
-            feats = torch.stack([enc(obs) for enc in self.encoders])
-            x = torch.cat([feats, action.expand(self.n_critics, -1, -1)], dim=-1)
-        return self.q(x).squeeze(-1)
+            return self.q.mse_backward(x, target, scale)
+        with torch.enable_grad():
+            q = self(obs, action)
+            loss = scale * (q - target).square().sum()
+        params = list(self.parameters())
+        for p, g in zip(params, torch.autograd.grad(loss, params), strict=True):
+            p.grad = g
+        return loss.detach(), q.detach()
+
+    def min_q(self, obs: Tensor, action: Tensor) -> Tensor:
+        """``min_i Q_i(s, a)``, shape ``(B,)``, differentiable in ``action`` only."""
+        with torch.no_grad():
+            feats = self.features(obs)
+        return self.q.min_output(feats, action)
 
 
 def make_adam(params: list[Tensor], lr: float, eps: float = 1e-8) -> torch.optim.Adam:
@@ -326,16 +360,12 @@ class SAC:
             soft_next = next_q - alpha * next_log_prob
             target_q = torch.addcmul(reward, 1.0 - terminated, soft_next, value=cfg.gamma)
 
-        # 4. Critic step: 0.5 * sum_i mse(Q_i, y) = 0.5 * n * mean over (i, b).
-        q = self.critic(obs, action)
-        critic_loss = (0.5 * cfg.n_critics) * (q - target_q).square().mean()
-        grads = torch.autograd.grad(critic_loss, self.critic_params)
-        for p, g in zip(self.critic_params, grads, strict=True):
-            p.grad = g
+        # 4. Critic step: 0.5 * sum_i mse(Q_i, y) = (0.5 / B) * sum over (i, b).
+        critic_loss, q = self.critic.mse_backward(obs, action, target_q, 0.5 / obs.shape[0])
         adam_step(self.critic_opt)
 
         # 5. Actor step against the updated critics; gradients for the actor only.
-        q_pi = self.critic(obs, action_pi).amin(0)
+        q_pi = self.critic.min_q(obs, action_pi)
         actor_loss = (alpha * log_prob_pi - q_pi).mean()
         grads = torch.autograd.grad(actor_loss, self.actor_params)
         for p, g in zip(self.actor_params, grads, strict=True):
@@ -352,12 +382,12 @@ class SAC:
 
         return torch.stack(
             [
-                critic_loss.detach(),
+                critic_loss,
                 actor_loss.detach(),
                 alpha[0],
                 ent_coef_loss,
                 -log_prob_detached.mean(),
-                q.detach().mean(),
+                q.mean(),
             ]
         )
 

@@ -260,8 +260,15 @@ class TanhDiagGaussian(ActionDistribution):
         return self._squash(self.base.rsample())
 
     def rsample_with_log_prob(self) -> tuple[Tensor, Tensor]:
-        u = self.base.rsample()
-        return self._squash(u), self._log_prob_pre_squash(u)
+        # u = mean + std * eps makes (u - mean) / std equal to eps, so the
+        # Gaussian term is written in eps: the same value and gradient as
+        # log_prob(u), in fewer operations (this runs twice per SAC update).
+        base = self.base
+        eps = torch.randn_like(base.mean)
+        u = torch.addcmul(base.mean, base.std, eps)
+        per_dim = -0.5 * eps.square() - base.log_std - log_one_minus_tanh_sq(u)
+        log_prob = per_dim.sum(-1) - (0.5 * math.log(2.0 * math.pi) * u.shape[-1])
+        return self._squash(u), log_prob - self._log_scale()
 
     def log_prob(self, action: Tensor) -> Tensor:
         self.base._check_action(action)
