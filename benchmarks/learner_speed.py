@@ -78,7 +78,6 @@ def sac_trial(which: str, steps: int) -> float:
     ``which`` is ``"ours"``, ``"sb3"`` or ``"gemms"`` (an update that did
     nothing but its :data:`SAC_GEMMS` products).
     """
-    data = random_transitions(np.random.default_rng(0), N_DATA)
     torch.manual_seed(0)
     if which == "gemms":
         a, b = torch.randn(256, 256), torch.randn(256, 256)
@@ -89,6 +88,7 @@ def sac_trial(which: str, steps: int) -> float:
 
         torch.mm(a, b)
         return steps / timed(gemms_only)
+    data = random_transitions(np.random.default_rng(0), N_DATA)
     if which == "ours":
         # Same actions in env units (Pendulum's box is [-2, 2]).
         ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())

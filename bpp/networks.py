@@ -73,6 +73,16 @@ class MLP(nn.Sequential):
         self.in_dim, self.out_dim = in_dim, out_dim
 
 
+def set_grads(loss: Tensor, params: Sequence[Tensor]) -> None:
+    """Set each ``p.grad`` to ``d loss / d p``, replacing what was there.
+
+    ``zero_grad()`` then ``loss.backward()`` in one pass, with gradients for
+    ``params`` only (``backward`` would also fill every other leaf).
+    """
+    for p, g in zip(params, torch.autograd.grad(loss, params), strict=True):
+        p.grad = g
+
+
 class EnsembleMLP(nn.Module):
     """``n_members`` independent MLPs of one shape, evaluated with batched matmuls.
 
@@ -188,9 +198,7 @@ class EnsembleMLP(nn.Module):
         with torch.enable_grad():
             out = self._evaluate(members_x, list(self.weights), list(self.biases)).squeeze(-1)
             loss = scale * (out - target).square().sum()
-            grads = torch.autograd.grad(loss, params)
-        for p, g in zip(params, grads, strict=True):
-            p.grad = g
+        set_grads(loss, params)
         return loss.detach(), out.detach()
 
     def min_output(self, features: Tensor, action: Tensor) -> Tensor:
@@ -207,17 +215,15 @@ class EnsembleMLP(nn.Module):
                 f"min_output needs features (..., f) and action (B, k) with f + k = {self.in_dim},"
                 f" got {tuple(features.shape)} and {tuple(action.shape)}"
             )
-        features = features.detach()
         # Per-member features (n, B, f) see the action through an expand.
         action_in = action.expand(features.shape[0], -1, -1) if features.dim() == 3 else action
-        x = torch.cat([features, action_in.detach()], dim=-1)
-        self._check_input(x)
+        x = torch.cat([features.detach(), action_in], dim=-1)
+        members_x = self._check_input(x)
         weights = [w.detach() for w in self.weights]
         biases = [b.detach() for b in self.biases]
         if self._use_kernel(x):
-            return _MinOutput.apply(x, action, weights, biases, self.activation)
-        x = torch.cat([features, action_in], dim=-1)
-        return self._evaluate(self._check_input(x), weights, biases).squeeze(-1).amin(0)
+            return _MinOutput.apply(x.detach(), action, weights, biases, self.activation)
+        return self._evaluate(members_x, weights, biases).squeeze(-1).amin(0)
 
 
 class _MinOutput(torch.autograd.Function):

@@ -35,7 +35,7 @@ from torch import Tensor, nn
 from bpp.algos.buffers import RolloutBuffer, as_float_tensor, compute_gae, require_keys
 from bpp.algos.sac import adam_step, make_adam
 from bpp.distributions.base import ActionDistribution, PolicyHead
-from bpp.networks import MLP, NetworkConfig, make_encoder
+from bpp.networks import MLP, NetworkConfig, make_encoder, set_grads
 
 
 def _default_ppo_net() -> NetworkConfig:
@@ -383,9 +383,7 @@ class PPO:
 
     def _step(self, loss: Tensor) -> None:
         """One Adam step on ``loss`` after clipping the global gradient norm."""
-        grads = torch.autograd.grad(loss, self.params)
-        for p, g in zip(self.params, grads, strict=True):
-            p.grad = g
+        set_grads(loss, self.params)
         torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm, foreach=True)
         adam_step(self.optimizer)
 

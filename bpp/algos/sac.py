@@ -50,7 +50,7 @@ from torch.optim.adam import adam as functional_adam
 
 from bpp.algos.buffers import ReplayBuffer
 from bpp.distributions.base import ActionDistribution, PolicyHead
-from bpp.networks import MLP, EnsembleMLP, NetworkConfig, make_encoder
+from bpp.networks import MLP, EnsembleMLP, NetworkConfig, make_encoder, set_grads
 
 
 class SACConfig(BaseModel):
@@ -191,9 +191,7 @@ class EnsembleCritic(nn.Module):
         with torch.enable_grad():
             q = self(obs, action)
             loss = scale * (q - target).square().sum()
-        params = list(self.parameters())
-        for p, g in zip(params, torch.autograd.grad(loss, params), strict=True):
-            p.grad = g
+        set_grads(loss, list(self.parameters()))
         return loss.detach(), q.detach()
 
     def min_q(self, obs: Tensor, action: Tensor) -> Tensor:
@@ -367,9 +365,7 @@ class SAC:
         # 5. Actor step against the updated critics; gradients for the actor only.
         q_pi = self.critic.min_q(obs, action_pi)
         actor_loss = (alpha * log_prob_pi - q_pi).mean()
-        grads = torch.autograd.grad(actor_loss, self.actor_params)
-        for p, g in zip(self.actor_params, grads, strict=True):
-            p.grad = g
+        set_grads(actor_loss, self.actor_params)
         if self.learn_alpha:
             # d/dlog_alpha of -mean(log_alpha * (log pi + H_target)).
             self.log_alpha.grad = -(log_prob_detached + self.target_entropy).mean().reshape(1)
