@@ -15,7 +15,8 @@ Trials alternate between the two implementations so that both see the same
 machine load (for SAC, each trial in a fresh process); the printed rates are
 medians over trials.
 
-Run: ``.venv/bin/python benchmarks/learner_speed.py [--trials 5] [--threads 1]``
+Run: ``.venv/bin/python benchmarks/learner_speed.py [--trials 5] [--threads 1] [--sac-warmup 20]``;
+``--sac-warmup 1000`` times the steady state of a long run (see ``bpp.algos.optim``).
 """
 
 from __future__ import annotations
@@ -72,8 +73,8 @@ def sb3_quiet(model) -> None:
 SAC_GEMMS = 15
 
 
-def sac_trial(which: str, steps: int) -> float:
-    """Updates/s of one implementation, built, warmed up and timed in this process.
+def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
+    """Updates/s of one implementation, built, warmed up (``warmup`` updates) and timed here.
 
     ``which`` is ``"ours"``, ``"sb3"`` or ``"gemms"`` (an update that did
     nothing but its :data:`SAC_GEMMS` products).
@@ -93,7 +94,7 @@ def sac_trial(which: str, steps: int) -> float:
         # Same actions in env units (Pendulum's box is [-2, 2]).
         ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
         ours.add({**data, "action": 2.0 * data["action"]})
-        ours.train(20)
+        ours.train(warmup)
         return steps / timed(lambda: ours.train(steps))
     if which != "sb3":
         raise ValueError(f"unknown SAC trial {which!r}; allowed: 'ours', 'sb3', 'gemms'")
@@ -116,11 +117,11 @@ def sac_trial(which: str, steps: int) -> float:
             data["terminated"][i : i + 1],
             [{}],
         )
-    theirs.train(gradient_steps=20, batch_size=256)
+    theirs.train(gradient_steps=warmup, batch_size=256)
     return steps / timed(lambda: theirs.train(gradient_steps=steps, batch_size=256))
 
 
-def bench_sac(steps: int, trials: int, threads: int) -> tuple[float, float, float]:
+def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> tuple[float, float, float]:
     """Median updates/s: ours, SB3's, and an update that did nothing but its GEMMs.
 
     Every trial is a fresh process (this script with ``--sac-trial``), run in
@@ -133,6 +134,7 @@ def bench_sac(steps: int, trials: int, threads: int) -> tuple[float, float, floa
         for which, rate in rates.items():
             command = [sys.executable, __file__, "--sac-trial", which]
             command += ["--sac-steps", str(steps), "--threads", str(threads)]
+            command += ["--sac-warmup", str(warmup)]
             done = subprocess.run(command, capture_output=True, text=True, check=False)
             if done.returncode != 0:
                 raise RuntimeError(f"SAC trial {which!r} failed:\n{done.stderr.strip()}")
@@ -216,20 +218,27 @@ def main() -> None:
     parser.add_argument("--sac-steps", type=int, default=200, help="SAC gradient steps per trial")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument(
+        "--sac-warmup",
+        type=int,
+        default=20,
+        help="SAC updates before timing; from about 500 on, Adam's moments of dead units "
+        "are subnormal (see bpp.algos.optim), which is the steady state of a long run",
+    )
+    parser.add_argument(
         "--sac-trial", choices=("ours", "sb3", "gemms"), help="internal: one SAC trial, then exit"
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.sac_trial:
-        print(sac_trial(args.sac_trial, args.sac_steps))
+        print(sac_trial(args.sac_trial, args.sac_steps, args.sac_warmup))
         return
     data = random_transitions(np.random.default_rng(0), N_DATA)
 
     print(f"threads={args.threads} trials={args.trials} (medians)")
-    ours, theirs, floor = bench_sac(args.sac_steps, args.trials, args.threads)
+    ours, theirs, floor = bench_sac(args.sac_steps, args.trials, args.threads, args.sac_warmup)
     print(
         f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
-        f"   ratio {ours / theirs:5.2f}x"
+        f"   ratio {ours / theirs:5.2f}x   (timed after {args.sac_warmup} updates)"
     )
     print(
         f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "

@@ -45,6 +45,9 @@ CASES = [
     (3, 5, (7,), "tanh", True),
     (2, 5, (6, 5), "relu", False),
     (1, 3, (), "relu", True),
+    # wider than the kernel's thin-input loop (16): the first layer is a product
+    (2, 20, (6, 5), "relu", True),
+    (2, 17, (), "tanh", False),
 ]
 
 

@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 from bpp.algos.buffers import RolloutBuffer, as_float_tensor, compute_gae, require_keys
-from bpp.algos.sac import adam_step, make_adam
+from bpp.algos.optim import adam_step, make_adam, subnormals_flushed
 from bpp.distributions.base import ActionDistribution, PolicyHead
 from bpp.networks import MLP, NetworkConfig, make_encoder, set_grads
 
@@ -315,22 +315,8 @@ class PPO:
                 f"rollout holds {len(self.rollout)} of {self.rollout.capacity} samples; "
                 "train() needs a full one"
             )
-        cfg = self.config
-        rows: list[Tensor] = []
-        stop = False
-        kl_index = self.METRICS.index("approx_kl")
-        for _ in range(cfg.n_epochs):
-            for mb in self.rollout.minibatches(cfg.batch_size, self.generator):
-                loss, metrics = self._loss(mb)
-                # SB3 checks the KL before the step and drops the minibatch.
-                if cfg.target_kl is not None and float(metrics[kl_index]) > 1.5 * cfg.target_kl:
-                    stop = True
-                    break
-                self._step(loss)
-                rows.append(metrics)
-            self.n_updates += 1
-            if stop:
-                break
+        with subnormals_flushed():  # see bpp.algos.optim: Adam's moments go subnormal
+            rows, stop = self._epochs()
         values, returns = self.rollout.value, self.rollout.ret
         explained = 1.0 - float(torch.var(returns - values, correction=0)) / max(
             float(torch.var(returns, correction=0)), 1e-12
@@ -344,6 +330,23 @@ class PPO:
             out.update(zip(self.METRICS, means, strict=True))
             out["loss"] = float(table[-1, self.METRICS.index("loss")])
         return out
+
+    def _epochs(self) -> tuple[list[Tensor], bool]:
+        """The epochs of :meth:`train`: per-minibatch metrics, and whether the KL stopped them."""
+        cfg = self.config
+        rows: list[Tensor] = []
+        kl_index = self.METRICS.index("approx_kl")
+        for _ in range(cfg.n_epochs):
+            for mb in self.rollout.minibatches(cfg.batch_size, self.generator):
+                loss, metrics = self._loss(mb)
+                # SB3 checks the KL before the step and drops the minibatch.
+                if cfg.target_kl is not None and float(metrics[kl_index]) > 1.5 * cfg.target_kl:
+                    self.n_updates += 1
+                    return rows, True
+                self._step(loss)
+                rows.append(metrics)
+            self.n_updates += 1
+        return rows, False
 
     def _loss(self, mb: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """``(loss, metrics (len(METRICS),))`` on one minibatch."""

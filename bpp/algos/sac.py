@@ -46,9 +46,9 @@ from typing import Any
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import Tensor, nn
-from torch.optim.adam import adam as functional_adam
 
 from bpp.algos.buffers import ReplayBuffer
+from bpp.algos.optim import adam_step, make_adam, subnormals_flushed
 from bpp.distributions.base import ActionDistribution, PolicyHead
 from bpp.networks import MLP, EnsembleMLP, NetworkConfig, make_encoder, set_grads
 
@@ -201,48 +201,6 @@ class EnsembleCritic(nn.Module):
         return self.q.min_output(feats, action)
 
 
-def make_adam(params: list[Tensor], lr: float, eps: float = 1e-8) -> torch.optim.Adam:
-    """Adam with PyTorch's defaults (SB3's), fused into one kernel where supported."""
-    try:
-        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
-    except (RuntimeError, ValueError):
-        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
-
-
-def adam_step(opt: torch.optim.Adam) -> None:
-    """``opt.step()`` through the functional ``torch.optim.adam.adam``, on ``opt``'s own state.
-
-    Same update and same state (so ``opt.state_dict()`` is unchanged in
-    meaning), without ``Optimizer.step``'s per-call hooks, profiler records
-    and group re-initialisation, which cost about as much as the fused kernel
-    for networks this small. The first call initialises the state the
-    standard way.
-    """
-    if not opt.state:
-        opt.step()
-        return
-    for group in opt.param_groups:
-        params = [p for p in group["params"] if p.grad is not None]
-        states = [opt.state[p] for p in params]
-        functional_adam(
-            params,
-            [p.grad for p in params],
-            [s["exp_avg"] for s in states],
-            [s["exp_avg_sq"] for s in states],
-            [],
-            [s["step"] for s in states],
-            foreach=group["foreach"],
-            fused=group["fused"],
-            amsgrad=group["amsgrad"],
-            beta1=group["betas"][0],
-            beta2=group["betas"][1],
-            lr=group["lr"],
-            weight_decay=group["weight_decay"],
-            eps=group["eps"],
-            maximize=group["maximize"],
-        )
-
-
 class SAC:
     """The SAC learner.
 
@@ -327,7 +285,8 @@ class SAC:
         steps = self.config.gradient_steps if gradient_steps is None else gradient_steps
         if steps < 1:
             raise ValueError(f"gradient_steps must be >= 1, got {steps}")
-        rows = [self.update(self.replay.sample(self.config.batch_size)) for _ in range(steps)]
+        with subnormals_flushed():  # see bpp.algos.optim: Adam's moments go subnormal
+            rows = [self.update(self.replay.sample(self.config.batch_size)) for _ in range(steps)]
         means = torch.stack(rows).mean(0).tolist()
         return dict(zip(self.METRICS, means, strict=True))
 

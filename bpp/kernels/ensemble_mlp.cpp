@@ -10,10 +10,11 @@
 // the backward reads back cold, and every layer adds passes for the bias,
 // the activation, its derivative and the bias gradient. Here the forward and
 // backward of one block of rows run back to back while the block is in
-// cache, and those passes are fused into the loops below; the matrix
-// products are ATen's (MKL). The actor loss's backward through the critics
-// runs each member only on the rows where it is the minimum, since the
-// others get no gradient: B rows over all members instead of n B.
+// cache, and those passes are fused into the loops below; the wide matrix
+// products are ATen's (MKL), the thin first and the width-1 last layer are
+// loops. The actor loss's backward through the critics runs each member only
+// on the rows where it is the minimum, since the others get no gradient: B
+// rows over all members instead of n B, read in place.
 //
 // ensemble_mlp_forward(x, weights, biases, act) -> q (n, B, 1), no gradient.
 // ensemble_mlp_mse_grad_(x, y, weights, biases, grad_weights, grad_biases,
@@ -29,8 +30,6 @@
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/bmm.h>
 #include <ATen/ops/empty.h>
-#include <ATen/ops/index_add.h>
-#include <ATen/ops/index_select.h>
 #include <ATen/ops/scalar_tensor.h>
 #include <ATen/ops/sum.h>
 #include <torch/library.h>
@@ -107,9 +106,9 @@ Tensor input_block(const Network& net, const Tensor& x, int64_t start, int64_t r
   return x.narrow(1, start, rows);
 }
 
-// z <- act(z + b) in place (or z + b for the last layer); z (n, rows, d), b (n, 1, d).
+// z <- act(z + b) in place; z (n, rows, d), b (n, 1, d).
 template <typename T>
-void add_bias_activate(Tensor& z, const Tensor& b, bool activate, Activation act) {
+void add_bias_activate(Tensor& z, const Tensor& b, Activation act) {
   const int64_t n = z.size(0), rows = z.size(1), d = z.size(2);
   T* zp = z.data_ptr<T>();
   const T* bp = b.data_ptr<T>();
@@ -117,9 +116,7 @@ void add_bias_activate(Tensor& z, const Tensor& b, bool activate, Activation act
     for (int64_t r = 0; r < rows; ++r) {
       T* zr = zp + (i * rows + r) * d;
       const T* bi = bp + i * d;
-      if (!activate) {
-        for (int64_t j = 0; j < d; ++j) zr[j] += bi[j];
-      } else if (act == Activation::kRelu) {
+      if (act == Activation::kRelu) {
         for (int64_t j = 0; j < d; ++j) zr[j] = std::max(zr[j] + bi[j], T(0));
       } else {
         for (int64_t j = 0; j < d; ++j) zr[j] = std::tanh(zr[j] + bi[j]);
@@ -127,14 +124,96 @@ void add_bias_activate(Tensor& z, const Tensor& b, bool activate, Activation act
     }
 }
 
+// The first layer of an input at most this wide (SAC's critics see [s, a], a
+// few numbers) and the width-1 last layer are loops rather than matrix
+// products: ATen's products of such degenerate shapes cost more than their
+// arithmetic, and a loop takes the bias and the activation in the same pass.
+// Measured on the development VM (two critics, 256x256, batch 256): the
+// forward op 2-3% faster than with products for these two layers.
+constexpr int64_t kThinInput = 16;
+
+// sum_j a_j b_j over n numbers. The compiler keeps a sum in program order
+// (no -ffast-math), so a plain loop is one serial chain of adds; 64 partial
+// sums let it use vector registers, several of them in flight.
+template <typename T>
+T dot(const T* a, const T* b, int64_t n) {
+  constexpr int64_t kLanes = 64;
+  T part[kLanes] = {};
+  int64_t j = 0;
+  for (; j + kLanes <= n; j += kLanes)
+    for (int64_t u = 0; u < kLanes; ++u) part[u] += a[j + u] * b[j + u];
+  T acc = T(0);
+  for (int64_t u = 0; u < kLanes; ++u) acc += part[u];
+  for (; j < n; ++j) acc += a[j] * b[j];
+  return acc;
+}
+
+// z = act(x W + b) (or x W + b for the last layer) for a thin x (n, rows, d_0)
+// whose last dimension is contiguous; W (n, d_0, d), b (n, 1, d).
+template <typename T>
+Tensor thin_layer(const Tensor& x, const Tensor& w, const Tensor& b, bool activate,
+                  Activation act) {
+  const int64_t n = x.size(0), rows = x.size(1), d0 = x.size(2), d = w.size(2);
+  Tensor z = at::empty({n, rows, d}, w.options());
+  const T* xp = x.data_ptr<T>();
+  const T* wp = w.data_ptr<T>();
+  const T* bp = b.data_ptr<T>();
+  T* zp = z.data_ptr<T>();
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t r = 0; r < rows; ++r) {
+      const T* xr = xp + i * x.stride(0) + r * x.stride(1);
+      T* zr = zp + (i * rows + r) * d;
+      std::copy(bp + i * d, bp + (i + 1) * d, zr);
+      for (int64_t k = 0; k < d0; ++k) {
+        const T xk = xr[k];
+        const T* wk = wp + (i * d0 + k) * d;
+        for (int64_t j = 0; j < d; ++j) zr[j] += xk * wk[j];
+      }
+      if (activate && act == Activation::kRelu) {
+        for (int64_t j = 0; j < d; ++j) zr[j] = std::max(zr[j], T(0));
+      } else if (activate) {
+        for (int64_t j = 0; j < d; ++j) zr[j] = std::tanh(zr[j]);
+      }
+    }
+  return z;
+}
+
+// q = h w + b for the width-1 last layer: one dot product per row; h (n,
+// rows, d) with a contiguous last dimension (an input block is a view).
+template <typename T>
+Tensor width_one_layer(const Tensor& h, const Tensor& w, const Tensor& b) {
+  const int64_t n = h.size(0), rows = h.size(1), d = h.size(2);
+  Tensor q = at::empty({n, rows, 1}, h.options());
+  const T* hp = h.data_ptr<T>();
+  const T* wp = w.data_ptr<T>();
+  const T* bp = b.data_ptr<T>();
+  T* qp = q.data_ptr<T>();
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t r = 0; r < rows; ++r) {
+      const T* hr = hp + i * h.stride(0) + r * h.stride(1);
+      qp[i * rows + r] = dot(hr, wp + i * d, d) + bp[i];
+    }
+  return q;
+}
+
+bool thin_input(const Network& net) { return net.in_dim <= kThinInput; }
+
 // Activations of one block: h[0] is the input, h[l + 1] the output of layer l.
 std::vector<Tensor> forward_block(const Network& net, Tensor input) {
   std::vector<Tensor> h{std::move(input)};
   const size_t layers = net.weights.size();
   for (size_t l = 0; l < layers; ++l) {
-    Tensor z = at::bmm(h.back(), net.weights[l]);
-    AT_DISPATCH_FLOATING_TYPES(z.scalar_type(), "ensemble_mlp_forward", [&] {
-      add_bias_activate<scalar_t>(z, net.biases[l], l + 1 < layers, net.act);
+    const bool hidden = l + 1 < layers;
+    Tensor z;
+    AT_DISPATCH_FLOATING_TYPES(h.back().scalar_type(), "ensemble_mlp_forward", [&] {
+      if (l == 0 && thin_input(net)) {
+        z = thin_layer<scalar_t>(h[0], net.weights[0], net.biases[0], hidden, net.act);
+      } else if (!hidden) {
+        z = width_one_layer<scalar_t>(h.back(), net.weights[l], net.biases[l]);
+      } else {
+        z = at::bmm(h.back(), net.weights[l]);
+        add_bias_activate<scalar_t>(z, net.biases[l], net.act);
+      }
     });
     h.push_back(std::move(z));
   }
@@ -255,6 +334,66 @@ std::tuple<Tensor, Tensor> ensemble_mlp_mse_grad_(const Tensor& x_in, const Tens
   return {at::scalar_tensor(loss, x.options()), q};
 }
 
+// g (1, picked, d) <- g * act'(h) in place on the picked rows of one
+// member's block of activations hm (rows, d).
+template <typename T>
+void activation_backward_rows(Tensor& g, const T* hm, const std::vector<int64_t>& picked,
+                              Activation act) {
+  const int64_t d = g.size(2);
+  T* gp = g.data_ptr<T>();
+  for (size_t j = 0; j < picked.size(); ++j) {
+    T* gr = gp + int64_t(j) * d;
+    const T* hr = hm + picked[j] * d;
+    if (act == Activation::kRelu) {
+      for (int64_t c = 0; c < d; ++c) gr[c] = hr[c] > T(0) ? gr[c] : T(0);
+    } else {
+      for (int64_t c = 0; c < d; ++c) gr[c] *= T(1) - hr[c] * hr[c];
+    }
+  }
+}
+
+// Member i's part of d min_i q_i / d x[d_0 - k:] on one block: its picked
+// rows, each weighted by its share, back through the member's layers into
+// grad (rows, k) (+=). h are the block's activations (forward_block).
+template <typename T>
+void min_input_grad_member(const Network& net, const std::vector<Tensor>& h, int64_t i,
+                           const std::vector<int64_t>& picked, const std::vector<double>& share,
+                           int64_t k, T* grad) {
+  const size_t layers = net.weights.size();
+  const int64_t rows = h[0].size(1), d0 = net.in_dim, d1 = net.weights[0].size(2);
+  const T* w0 = net.weights[0].data_ptr<T>() + i * d0 * d1;  // member i's (d_0, d_1)
+  if (layers == 1) {  // q = x W_0 + b: d q / d x_c = W_0[c, 0]
+    for (const int64_t r : picked)
+      for (int64_t c = 0; c < k; ++c) grad[r * k + c] += T(share[r]) * w0[d0 - k + c];
+    return;
+  }
+  // Through the width-1 last layer: g = share * w_L-1^T, times act'(h_L-1).
+  const int64_t d = h[layers - 1].size(2);
+  const T* w_last = net.weights[layers - 1].data_ptr<T>() + i * d;
+  Tensor g = at::empty({1, static_cast<int64_t>(picked.size()), d}, h[0].options());
+  T* gp = g.data_ptr<T>();
+  for (size_t j = 0; j < picked.size(); ++j) {
+    const T s = T(share[picked[j]]);
+    for (int64_t c = 0; c < d; ++c) gp[int64_t(j) * d + c] = s * w_last[c];
+  }
+  activation_backward_rows<T>(g, h[layers - 1].data_ptr<T>() + i * rows * d, picked, net.act);
+  // The middle layers, each a product with W_l^T on the picked rows only.
+  for (size_t l = layers - 1; l-- > 1;) {
+    g = at::bmm(g, net.weights[l].narrow(0, i, 1).transpose(1, 2));
+    const int64_t dl = h[l].size(2);
+    activation_backward_rows<T>(g, h[l].data_ptr<T>() + i * rows * dl, picked, net.act);
+  }
+  // Into the last k inputs: grad[r, c] += g_r . W_0[d_0 - k + c, :]. Summed
+  // over members: every member sees the same action.
+  gp = g.data_ptr<T>();
+  for (size_t j = 0; j < picked.size(); ++j) {
+    const T* gr = gp + int64_t(j) * d1;
+    for (int64_t c = 0; c < k; ++c) {
+      grad[picked[j] * k + c] += dot(gr, w0 + (d0 - k + c) * d1, d1);
+    }
+  }
+}
+
 std::tuple<Tensor, Tensor> ensemble_mlp_min_input_grad(const Tensor& x_in, at::TensorList weights,
                                                        at::TensorList biases,
                                                        c10::string_view activation, int64_t k) {
@@ -265,9 +404,6 @@ std::tuple<Tensor, Tensor> ensemble_mlp_min_input_grad(const Tensor& x_in, at::T
   const size_t layers = net.weights.size();
   TORCH_CHECK(k >= 1 && k <= net.in_dim, "ensemble_mlp_min_input_grad: k must be in [1, ",
               net.in_dim, "], got ", k);
-  // Only the last k inputs need a gradient, so the first layer's backward
-  // uses only those rows of W_0.
-  const Tensor w0_tail_t = net.weights[0].narrow(1, net.in_dim - k, k).transpose(1, 2);
   Tensor qmin = at::empty({batch}, x.options());
   Tensor grad = at::empty({batch, k}, x.options());
   for (int64_t start = 0; start < batch; start += kBlockRows) {
@@ -295,30 +431,14 @@ std::tuple<Tensor, Tensor> ensemble_mlp_min_input_grad(const Tensor& x_in, at::T
         mp[r] = m;
       }
     });
-    Tensor grad_block = grad.narrow(0, start, rows);
+    Tensor grad_block = grad.narrow(0, start, rows);  // (rows, k), contiguous
     grad_block.zero_();
     for (int64_t i = 0; i < net.n; ++i) {
-      const int64_t picked = static_cast<int64_t>(selected[i].size());
-      if (picked == 0) continue;
-      Tensor index = at::empty({picked}, x.options().dtype(at::kLong));
-      Tensor g = at::empty({1, picked, 1}, x.options());
+      if (selected[i].empty()) continue;
       AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ensemble_mlp_min_input_grad", [&] {
-        int64_t* ip = index.data_ptr<int64_t>();
-        scalar_t* gp = g.data_ptr<scalar_t>();
-        for (int64_t j = 0; j < picked; ++j) {
-          ip[j] = selected[i][j];
-          gp[j] = static_cast<scalar_t>(share[selected[i][j]]);
-        }
+        min_input_grad_member<scalar_t>(net, h, i, selected[i], share, k,
+                                        grad_block.data_ptr<scalar_t>());
       });
-      for (size_t l = layers; l-- > 1;) {
-        g = at::bmm(g, net.weights[l].narrow(0, i, 1).transpose(1, 2));
-        const Tensor h_rows = h[l].narrow(0, i, 1).index_select(1, index);
-        AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ensemble_mlp_min_input_grad", [&] {
-          activation_backward<scalar_t>(g, h_rows, net.act, nullptr, false);
-        });
-      }
-      // Summed over members: every member sees the same action.
-      grad_block.index_add_(0, index, at::bmm(g, w0_tail_t.narrow(0, i, 1)).squeeze(0));
     }
   }
   return {qmin, grad};
