@@ -4,14 +4,16 @@ Subnormals: Adam's first moment ``m <- 0.9 m + 0.1 g`` of a parameter whose
 gradient stays zero (a dead ReLU unit, common in SAC's critics) decays by
 10x every 22 steps and enters float32's subnormal range (below about
 1.2e-38) a few hundred steps into training. x86 cores handle subnormal
-operands in microcode, many times slower than normal ones. Measured on the
-development VM (SAC 256x256, batch 256, one thread, random Pendulum-shaped
-replay): after 800 updates 46,000 of the critics' 134,000 first moments
-were subnormal, the critics' fused Adam step took 1.23 ms instead of
-0.115 ms, and the whole update 6.8 ms instead of 5.1 ms.
-:func:`subnormals_flushed` (x86 FTZ/DAZ) keeps it at 5.1 ms. Flushing only
-changes numbers below 1.2e-38 (2.2e-308 in float64) to zero; the resulting
-change of a parameter is below 1e-30, far under float32's resolution.
+operands in microcode, many times slower than normal ones. Measured with
+``benchmarks/subnormals.py`` (SAC 256x256, batch 256, one thread, random
+Pendulum-shaped replay, shared development VM): by update 800 about 15,000
+of the critics' 134,000 first moments were subnormal, and from then on (to
+update 2,400) an unflushed update took 1.2-1.5x a flushed one's time; timed
+by hand in the same setting, the critics' fused Adam step alone went from
+0.115 ms to 1.23 ms. :func:`subnormals_flushed` (x86 FTZ/DAZ) avoids that.
+Flushing only changes numbers below 1.2e-38 (2.2e-308 in float64) to zero;
+the resulting change of a parameter is below 1e-30, far under float32's
+resolution.
 """
 
 from __future__ import annotations

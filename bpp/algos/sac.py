@@ -25,15 +25,17 @@ gradients of the actor loss taken only with respect to the actor (SB3 also
 computes unused critic gradients there), fused Adam, the temperature's Adam
 step fused into the actor's (it is the same Adam; step 2 only needs the
 pre-update value), Adam called through its functional form
-(:func:`adam_step`), and an in-place ``_foreach_lerp_`` for the Polyak update.
+(:func:`adam_step`), an in-place ``_foreach_lerp_`` for the Polyak update,
+and subnormals flushed to zero while training (:mod:`bpp.algos.optim`:
+Adam's moments of dead units otherwise slow a long run down).
 
 Measured with ``benchmarks/learner_speed.py`` (one thread, 256x256, batch
-256, each trial in a fresh process, shared 2-core development VM): 1.55x
-SB3's updates/s with the kernel, 1.35x without (``BPP_NATIVE=0``). The 15
+256, each trial in a fresh process, shared 2-core development VM): 1.59x
+SB3's updates/s timed from update 20, 1.72x from update 1000. The 15
 products of 256x256 matrices an update needs (SB3: 18) alone would run at
-3.3x SB3's rate; most of the rest is elementwise work and per-operation
-overhead of the actor and its head; ``torch.compile`` of the update
-measured no gain on this machine.
+3.1-3.3x SB3's rate; most of the rest is elementwise work and
+per-operation overhead of the actor and its head. ``torch.compile`` of the
+losses, or of the actor's sampling, measured no gain over this path here.
 """
 
 from __future__ import annotations
