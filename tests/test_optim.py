@@ -99,3 +99,35 @@ def test_ppo_steps_run_flushed(monkeypatch):
     monkeypatch.setattr(ppo, "_step", recording_flush_state(ppo._step, seen))
     ppo.train()
     assert seen == [True] * 4 and not optim.flushing_subnormals()
+
+
+def head_numbers(head, params: torch.Tensor, action: torch.Tensor) -> list[torch.Tensor]:
+    """log_prob, entropy, a reparameterised sample's log_prob, and their gradient."""
+    params = params.detach().requires_grad_()
+    dist = head.distribution(params)
+    torch.manual_seed(3)
+    sample, sample_log_prob = dist.rsample_with_log_prob()
+    out = [dist.log_prob(action), dist.entropy(), sample, sample_log_prob]
+    (grad,) = torch.autograd.grad(sum(o.sum() for o in out), params)
+    return [o.detach() for o in out] + [grad]
+
+
+@needs_ftz
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_policy_heads_compute_the_same_numbers_when_flushing(dtype):
+    # SAC and PPO train with flushing on; the heads' maths must not depend on
+    # subnormals, even at extreme dispersions (params scaled far out).
+    from bpp.distributions.gaussian import TanhGPPRotationHead
+    from bpp.distributions.pose import BinghamRotationHead
+
+    gen = torch.Generator().manual_seed(0)
+    for head, n_params in ((BinghamRotationHead(), 19), (TanhGPPRotationHead(), 8)):
+        params = 6.0 * torch.randn(64, n_params, generator=gen, dtype=dtype)
+        action = torch.nn.functional.normalize(
+            torch.randn(64, 4, generator=gen, dtype=dtype), dim=-1
+        )
+        plain = head_numbers(head, params, action)
+        with optim.subnormals_flushed():
+            flushed = head_numbers(head, params, action)
+        for a, b in zip(plain, flushed, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
