@@ -56,6 +56,19 @@ def test_a_caller_that_flushes_already_keeps_flushing():
 
 
 @needs_ftz
+def test_the_probe_does_not_depend_on_the_default_dtype():
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # 2^-140 is a normal float64
+    try:
+        assert not optim.flushing_subnormals()
+        torch.set_flush_denormal(True)
+        assert optim.flushing_subnormals()
+    finally:
+        torch.set_flush_denormal(False)
+        torch.set_default_dtype(old)
+
+
+@needs_ftz
 def test_sac_updates_run_flushed(monkeypatch):
     torch.manual_seed(0)
     sac = SAC((3,), TanhGaussianHead(1, -1.0, 1.0), SACConfig(net=NetworkConfig(hidden=(8,))))

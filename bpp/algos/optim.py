@@ -31,7 +31,7 @@ _SUBNORMAL = 2.0**-140
 
 def flushing_subnormals() -> bool:
     """Whether this thread currently flushes subnormals to zero."""
-    return float(torch.full((), _SUBNORMAL) * 1.0) == 0.0
+    return float(torch.full((), _SUBNORMAL, dtype=torch.float32) * 1.0) == 0.0
 
 
 @contextlib.contextmanager
