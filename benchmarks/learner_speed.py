@@ -221,13 +221,15 @@ def main() -> None:
         "--sac-warmup",
         type=int,
         default=20,
-        help="SAC updates before timing; from about 500 on, Adam's moments of dead units "
-        "are subnormal (see bpp.algos.optim), which is the steady state of a long run",
+        help="SAC updates before timing (>= 1); a few hundred updates in, Adam's moments of "
+        "dead units turn subnormal (see bpp.algos.optim), the steady state of a long run",
     )
     parser.add_argument(
         "--sac-trial", choices=("ours", "sb3", "gemms"), help="internal: one SAC trial, then exit"
     )
     args = parser.parse_args()
+    if args.sac_warmup < 1:
+        parser.error(f"--sac-warmup must be >= 1, got {args.sac_warmup}")
     torch.set_num_threads(args.threads)
     if args.sac_trial:
         print(sac_trial(args.sac_trial, args.sac_steps, args.sac_warmup))
