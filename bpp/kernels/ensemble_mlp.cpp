@@ -106,6 +106,27 @@ Tensor input_block(const Network& net, const Tensor& x, int64_t start, int64_t r
   return x.narrow(1, start, rows);
 }
 
+// One row of d numbers: z <- act(z).
+template <typename T>
+void activate_row(T* z, int64_t d, Activation act) {
+  if (act == Activation::kRelu) {
+    for (int64_t j = 0; j < d; ++j) z[j] = std::max(z[j], T(0));
+  } else {
+    for (int64_t j = 0; j < d; ++j) z[j] = std::tanh(z[j]);
+  }
+}
+
+// One row of d numbers: g <- g * act'(h), where h = act(z) is the layer's
+// output (relu: [h > 0], the derivative torch takes at 0 too; tanh: 1 - h^2).
+template <typename T>
+void activation_derivative_row(T* g, const T* h, int64_t d, Activation act) {
+  if (act == Activation::kRelu) {
+    for (int64_t j = 0; j < d; ++j) g[j] = h[j] > T(0) ? g[j] : T(0);
+  } else {
+    for (int64_t j = 0; j < d; ++j) g[j] *= T(1) - h[j] * h[j];
+  }
+}
+
 // z <- act(z + b) in place; z (n, rows, d), b (n, 1, d).
 template <typename T>
 void add_bias_activate(Tensor& z, const Tensor& b, Activation act) {
@@ -116,11 +137,8 @@ void add_bias_activate(Tensor& z, const Tensor& b, Activation act) {
     for (int64_t r = 0; r < rows; ++r) {
       T* zr = zp + (i * rows + r) * d;
       const T* bi = bp + i * d;
-      if (act == Activation::kRelu) {
-        for (int64_t j = 0; j < d; ++j) zr[j] = std::max(zr[j] + bi[j], T(0));
-      } else {
-        for (int64_t j = 0; j < d; ++j) zr[j] = std::tanh(zr[j] + bi[j]);
-      }
+      for (int64_t j = 0; j < d; ++j) zr[j] += bi[j];
+      activate_row(zr, d, act);
     }
 }
 
@@ -169,11 +187,7 @@ Tensor thin_layer(const Tensor& x, const Tensor& w, const Tensor& b, bool activa
         const T* wk = wp + (i * d0 + k) * d;
         for (int64_t j = 0; j < d; ++j) zr[j] += xk * wk[j];
       }
-      if (activate && act == Activation::kRelu) {
-        for (int64_t j = 0; j < d; ++j) zr[j] = std::max(zr[j], T(0));
-      } else if (activate) {
-        for (int64_t j = 0; j < d; ++j) zr[j] = std::tanh(zr[j]);
-      }
+      if (activate) activate_row(zr, d, act);
     }
   return z;
 }
@@ -220,9 +234,8 @@ std::vector<Tensor> forward_block(const Network& net, Tensor input) {
   return h;
 }
 
-// g <- g * act'(h) in place, where h = act(z) is the layer's output
-// (relu: [h > 0], the derivative torch takes at 0 too; tanh: 1 - h^2). If
-// bias_grad is given, also bias_grad (+)= sum over rows of the new g.
+// g <- g * act'(h) in place (activation_derivative_row), g and h (n, rows,
+// d). If bias_grad is given, also bias_grad (+)= sum over rows of the new g.
 template <typename T>
 void activation_backward(Tensor& g, const Tensor& h, Activation act, Tensor* bias_grad,
                          bool accumulate) {
@@ -236,11 +249,7 @@ void activation_backward(Tensor& g, const Tensor& h, Activation act, Tensor* bia
     for (int64_t r = 0; r < rows; ++r) {
       T* gr = gp + (i * rows + r) * d;
       const T* hr = hp + (i * rows + r) * d;
-      if (act == Activation::kRelu) {
-        for (int64_t j = 0; j < d; ++j) gr[j] = hr[j] > T(0) ? gr[j] : T(0);
-      } else {
-        for (int64_t j = 0; j < d; ++j) gr[j] *= T(1) - hr[j] * hr[j];
-      }
+      activation_derivative_row(gr, hr, d, act);
       if (bi)
         for (int64_t j = 0; j < d; ++j) bi[j] += gr[j];
     }
@@ -343,12 +352,7 @@ void activation_backward_rows(Tensor& g, const T* hm, const std::vector<int64_t>
   T* gp = g.data_ptr<T>();
   for (size_t j = 0; j < picked.size(); ++j) {
     T* gr = gp + int64_t(j) * d;
-    const T* hr = hm + picked[j] * d;
-    if (act == Activation::kRelu) {
-      for (int64_t c = 0; c < d; ++c) gr[c] = hr[c] > T(0) ? gr[c] : T(0);
-    } else {
-      for (int64_t c = 0; c < d; ++c) gr[c] *= T(1) - hr[c] * hr[c];
-    }
+    activation_derivative_row(gr, hm + picked[j] * d, d, act);
   }
 }
 
