@@ -4,7 +4,9 @@
   critics, squashed Gaussian head), on a replay buffer of Pendulum-shaped
   random transitions (obs 3, action 1). Beside them, the rate of an update
   that did nothing but its 15 products of 256x256 matrices: the bound for
-  any implementation of the same maths.
+  any implementation of the same maths. And the rate of our update with
+  the actor's sampling, head and backward cut to their 4 products
+  (:class:`ProductsOnlyActor`): what any work on the actor side could reach.
 - PPO: samples per second through ``train()`` (10 epochs over a 2048-sample
   rollout, minibatch 64, diagonal Gaussian with a state-independent log-std),
   for SB3's default 64x64 tanh network and for 256x256.
@@ -72,12 +74,63 @@ def sb3_quiet(model) -> None:
 #: actor's backward. The rest of the layers are 3 or 1 wide.
 SAC_GEMMS = 15
 
+SAC_TRIALS = ("ours", "sb3", "gemms", "products-only-actor")
+
+
+class _ProductsOnlySample(torch.autograd.Function):
+    """The actor's sample cut to its 256^3 products (see :class:`ProductsOnlyActor`)."""
+
+    @staticmethod
+    def forward(ctx, obs, actor, *params):  # type: ignore[override]
+        torch.mm(actor.hidden, actor.weight)
+        ctx.actor = actor
+        return torch.tanh(obs[:, :1]), obs[:, 1].clone()
+
+    @staticmethod
+    def backward(ctx, grad_action, grad_log_prob):  # type: ignore[override]
+        actor = ctx.actor
+        torch.mm(actor.hidden, actor.weight.t())
+        torch.mm(actor.hidden.t(), actor.hidden)
+        return (None, None, *actor.zero_grads)
+
+
+class ProductsOnlyActor:
+    """A stand-in for ``SACPolicy.distribution`` that does only the actor's products.
+
+    The forward does the one 256^3 product of a real actor's forward (its
+    middle layer), the backward the two of its backward (dX and dW of that
+    layer), then gives zero gradients to the real actor's parameters, so
+    that their Adam step still runs. The action is ``tanh`` of the first
+    observation coordinate and ``log_prob`` the second, one cheap op each;
+    the critics, temperature and target see the same shapes as in a real
+    update. The update's rate with it bounds what any work on the actor and
+    its head could gain.
+    """
+
+    def __init__(self, params: list[torch.Tensor]) -> None:
+        self.params = params
+        self.zero_grads = [torch.zeros_like(p) for p in params]
+        self.hidden, self.weight = torch.randn(256, 256).relu(), torch.randn(256, 256)
+
+    def distribution(self, obs: torch.Tensor) -> ProductsOnlyActor:
+        """SAC calls ``rsample_with_log_prob`` on the result right away."""
+        self.obs = obs
+        return self
+
+    def rsample_with_log_prob(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if torch.is_grad_enabled():
+            return _ProductsOnlySample.apply(self.obs, self, *self.params)
+        torch.mm(self.hidden, self.weight)
+        return torch.tanh(self.obs[:, :1]), self.obs[:, 1].clone()
+
 
 def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
     """Updates/s of one implementation, built, warmed up (``warmup`` updates) and timed here.
 
-    ``which`` is ``"ours"``, ``"sb3"`` or ``"gemms"`` (an update that did
-    nothing but its :data:`SAC_GEMMS` products).
+    ``which`` is ``"ours"``, ``"sb3"``, ``"gemms"`` (an update that did
+    nothing but its :data:`SAC_GEMMS` products) or ``"products-only-actor"``
+    (ours, with the actor's forwards, head and backward cut to their 4
+    products by :class:`ProductsOnlyActor`).
     """
     torch.manual_seed(0)
     if which == "gemms":
@@ -90,14 +143,18 @@ def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
         torch.mm(a, b)
         return steps / timed(gemms_only)
     data = random_transitions(np.random.default_rng(0), N_DATA)
-    if which == "ours":
+    if which in ("ours", "products-only-actor"):
         # Same actions in env units (Pendulum's box is [-2, 2]).
         ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
         ours.add({**data, "action": 2.0 * data["action"]})
+        if which == "products-only-actor":
+            ours.policy.distribution = ProductsOnlyActor(ours.actor_params).distribution
         ours.train(warmup)
         return steps / timed(lambda: ours.train(steps))
     if which != "sb3":
-        raise ValueError(f"unknown SAC trial {which!r}; allowed: 'ours', 'sb3', 'gemms'")
+        raise ValueError(
+            f"unknown SAC trial {which!r}; allowed: {', '.join(map(repr, SAC_TRIALS))}"
+        )
     from stable_baselines3 import SAC as SB3SAC
 
     theirs = SB3SAC(
@@ -121,15 +178,15 @@ def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
     return steps / timed(lambda: theirs.train(gradient_steps=steps, batch_size=256))
 
 
-def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> tuple[float, float, float]:
-    """Median updates/s: ours, SB3's, and an update that did nothing but its GEMMs.
+def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> dict[str, float]:
+    """Median updates/s of each of :data:`SAC_TRIALS`.
 
     Every trial is a fresh process (this script with ``--sac-trial``), run in
     turn: in one shared process each learner slowed the other down, by up to
     20% for ours once SB3 had trained (measured), an effect of the process's
     history rather than of either implementation.
     """
-    rates: dict[str, list[float]] = {"ours": [], "sb3": [], "gemms": []}
+    rates: dict[str, list[float]] = {which: [] for which in SAC_TRIALS}
     for _ in range(trials):
         for which, rate in rates.items():
             command = [sys.executable, __file__, "--sac-trial", which]
@@ -139,7 +196,7 @@ def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> tuple[float
             if done.returncode != 0:
                 raise RuntimeError(f"SAC trial {which!r} failed:\n{done.stderr.strip()}")
             rate.append(float(done.stdout.split()[-1]))
-    return tuple(statistics.median(rates[k]) for k in ("ours", "sb3", "gemms"))  # type: ignore[return-value]
+    return {which: statistics.median(rate) for which, rate in rates.items()}
 
 
 def bench_ppo(
@@ -225,7 +282,7 @@ def main() -> None:
         "dead units turn subnormal (see bpp.algos.optim), the steady state of a long run",
     )
     parser.add_argument(
-        "--sac-trial", choices=("ours", "sb3", "gemms"), help="internal: one SAC trial, then exit"
+        "--sac-trial", choices=SAC_TRIALS, help="internal: one SAC trial, then exit"
     )
     args = parser.parse_args()
     if args.sac_warmup < 1:
@@ -237,7 +294,8 @@ def main() -> None:
     data = random_transitions(np.random.default_rng(0), N_DATA)
 
     print(f"threads={args.threads} trials={args.trials} (medians)")
-    ours, theirs, floor = bench_sac(args.sac_steps, args.trials, args.threads, args.sac_warmup)
+    sac = bench_sac(args.sac_steps, args.trials, args.threads, args.sac_warmup)
+    ours, theirs, floor = sac["ours"], sac["sb3"], sac["gemms"]
     print(
         f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
         f"   ratio {ours / theirs:5.2f}x   (timed after {args.sac_warmup} updates)"
@@ -245,6 +303,11 @@ def main() -> None:
     print(
         f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "
         f"{floor:6.1f} updates/s = {floor / theirs:4.2f}x SB3"
+    )
+    cut = sac["products-only-actor"]
+    print(
+        "  bound: ours with the actor's sampling and backward cut to their 4 products runs at "
+        f"{cut:6.1f} updates/s = {cut / theirs:4.2f}x SB3"
     )
     for hidden in ((64, 64), (256, 256)):
         ours, theirs = bench_ppo(data, hidden, args.trials)

@@ -30,12 +30,14 @@ and subnormals flushed to zero while training (:mod:`bpp.algos.optim`:
 Adam's moments of dead units otherwise slow a long run down).
 
 Measured with ``benchmarks/learner_speed.py`` (one thread, 256x256, batch
-256, each trial in a fresh process, shared 2-core development VM): 1.59x
-SB3's updates/s timed from update 20, 1.72x from update 1000. The 15
-products of 256x256 matrices an update needs (SB3: 18) alone would run at
-3.1-3.3x SB3's rate; most of the rest is elementwise work and
-per-operation overhead of the actor and its head. ``torch.compile`` of the
-losses, or of the actor's sampling, measured no gain over this path here.
+256, each trial in a fresh process, shared 2-core development VM):
+1.48-1.59x SB3's updates/s timed from update 20, 1.72x from update 1000.
+The 15 products of 256x256 matrices an update needs (SB3: 18) alone would
+run at 3.0-3.4x SB3's rate. The rest is elementwise work and per-operation
+overhead, spread over the whole update: with the actor's sampling, head and
+backward cut to their products (the benchmark's products-only actor), the
+update still ran at only 1.94x. ``torch.compile`` of the losses, or of the
+actor's sampling, measured no gain over this path here.
 """
 
 from __future__ import annotations
