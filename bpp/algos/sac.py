@@ -31,12 +31,12 @@ Adam's moments of dead units otherwise slow a long run down).
 
 Measured with ``benchmarks/learner_speed.py`` (one thread, 256x256, batch
 256, each trial in a fresh process, shared 2-core development VM):
-1.48-1.59x SB3's updates/s timed from update 20, 1.72x from update 1000.
+1.48-1.65x SB3's updates/s timed from update 20, 1.71-1.72x from update 1000.
 The 15 products of 256x256 matrices an update needs (SB3: 18) alone would
-run at 3.0-3.4x SB3's rate. The rest is elementwise work and per-operation
+run at 3.0-3.5x SB3's rate. The rest is elementwise work and per-operation
 overhead, spread over the whole update: with the actor's sampling, head and
 backward cut to their products (the benchmark's products-only actor), the
-update still ran at only 1.94x. ``torch.compile`` of the losses, or of the
+update still ran at only 1.88-1.94x. ``torch.compile`` of the losses, or of the
 actor's sampling, measured no gain over this path here.
 """
 
