@@ -118,10 +118,8 @@ class ProductsOnlyActor:
         return self
 
     def rsample_with_log_prob(self) -> tuple[torch.Tensor, torch.Tensor]:
-        if torch.is_grad_enabled():
-            return _ProductsOnlySample.apply(self.obs, self, *self.params)
-        torch.mm(self.hidden, self.weight)
-        return torch.tanh(self.obs[:, :1]), self.obs[:, 1].clone()
+        # Under no_grad (the target's sample) apply runs the forward alone.
+        return _ProductsOnlySample.apply(self.obs, self, *self.params)
 
 
 def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
