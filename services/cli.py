@@ -1,10 +1,13 @@
-"""The ``bpp`` command line.
+"""The ``bpp`` command line: one subcommand per role.
 
 ``bpp train --config configs/wahba_sac_bpp.yaml [--set key=value ...] [--resume | --overwrite]``
 trains in single-process mode (:mod:`services.train`). ``BPP_<SECTION>__<FIELD>``
 environment variables set config fields too (:mod:`services.config`); ``--set``
 wins over them. A bad config, override, variable or run directory prints
 ``bpp: error: ...`` naming the field and exits with status 2.
+
+Each subcommand is a pair of functions here: ``_add_<name>`` declares its
+arguments and ``_run_<name>`` runs it and returns the exit status.
 """
 
 from __future__ import annotations
@@ -13,26 +16,17 @@ import argparse
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
-from services.config import ConfigError, load_config
-from services.train import train
+from services.config import ConfigError, RunConfig, load_config
 
 __all__ = ["main"]
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="bpp", description="Bingham Policy Parameterization: training and services."
-    )
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    train = commands.add_parser(
-        "train",
-        help="train in a single process (Actor and Learner joined directly)",
-        description="Train in a single process. Outputs go to <output_dir>/<run_id>.",
-    )
-    train.add_argument("--config", required=True, help="YAML run config (see configs/)")
-    train.add_argument(
+def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--config`` and ``--set``, shared by every command that takes a run config."""
+    parser.add_argument("--config", required=True, help="YAML run config (see configs/)")
+    parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -41,14 +35,10 @@ def _parser() -> argparse.ArgumentParser:
         help="override a config field, e.g. --set sac.batch_size=64 (repeatable; "
         "wins over BPP_SAC__BATCH_SIZE=64-style environment variables)",
     )
-    mode = train.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--resume", action="store_true", help="continue the run from its latest checkpoint"
-    )
-    mode.add_argument(
-        "--overwrite", action="store_true", help="delete an existing run of this run_id first"
-    )
-    return parser
+
+
+def _load(args: argparse.Namespace) -> RunConfig:
+    return load_config(args.config, args.overrides, environ=os.environ)
 
 
 def _format_eval(result: dict[str, float]) -> str:
@@ -59,25 +49,65 @@ def _format_eval(result: dict[str, float]) -> str:
     return " ".join(parts)
 
 
+# ---- bpp train ------------------------------------------------------------------
+def _add_train(commands: argparse._SubParsersAction) -> None:
+    train = commands.add_parser(
+        "train",
+        help="train in a single process (Actor and Learner joined directly)",
+        description="Train in a single process. Outputs go to <output_dir>/<run_id>.",
+    )
+    _add_config_arguments(train)
+    mode = train.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--resume", action="store_true", help="continue the run from its latest checkpoint"
+    )
+    mode.add_argument(
+        "--overwrite", action="store_true", help="delete an existing run of this run_id first"
+    )
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from services.train import train
+
+    summary = train(_load(args), resume=args.resume, overwrite=args.overwrite)
+    print(
+        f"done: {summary['steps']} env steps, weights version {summary['version']}, "
+        f"{summary['wall_s']:.1f} s; train episode_return_mean "
+        f"{summary['episode_return_mean']:.4g}"
+    )
+    print(f"final eval (mode action): {_format_eval(summary['eval'])}")
+    print(f"run directory: {summary['run_dir']}")
+    return 0
+
+
+#: name -> (declare arguments, run); the order is the order of ``bpp --help``.
+COMMANDS: dict[
+    str,
+    tuple[Callable[[argparse._SubParsersAction], None], Callable[[argparse.Namespace], int]],
+] = {
+    "train": (_add_train, _run_train),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bpp", description="Bingham Policy Parameterization: training and services."
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add, _ in COMMANDS.values():
+        add(commands)
+    return parser
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bpp`` console script; returns the exit status."""
-    parser = _parser()
-    args = parser.parse_args(argv)
-    if args.command == "train":
-        try:
-            config = load_config(args.config, args.overrides, environ=os.environ)
-            summary = train(config, resume=args.resume, overwrite=args.overwrite)
-        except ConfigError as err:
-            print(f"bpp: error: {err}", file=sys.stderr)
-            return 2
-        print(
-            f"done: {summary['steps']} env steps, weights version {summary['version']}, "
-            f"{summary['wall_s']:.1f} s; train episode_return_mean "
-            f"{summary['episode_return_mean']:.4g}"
-        )
-        print(f"final eval (mode action): {_format_eval(summary['eval'])}")
-        print(f"run directory: {summary['run_dir']}")
-    return 0
+    args = _parser().parse_args(argv)
+    _, run = COMMANDS[args.command]
+    try:
+        return run(args)
+    except ConfigError as err:
+        print(f"bpp: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -35,9 +35,12 @@ from bpp.distributions.heads import HEAD_KINDS
 from envs import WAHBA, EnvConfig
 
 __all__ = [
+    "ActorConfig",
     "ConfigError",
     "HeadConfig",
+    "LearnerConfig",
     "RunConfig",
+    "TransportConfig",
     "apply_overrides",
     "env_overrides",
     "load_config",
@@ -95,6 +98,83 @@ class HeadConfig(BaseModel):
         return self.kind.startswith("bpp_")
 
 
+class TransportConfig(BaseModel):
+    """How a service process reaches the others (Zenoh); ``bpp train`` runs in-process instead.
+
+    Keys are ``bpp/<run_id>/...`` (docs/design.md). The defaults fit ``bpp launch``: every
+    process is a Zenoh client of one router on loopback.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["client", "peer"] = Field(
+        "client", description="Zenoh session mode: 'client' (through a router) or 'peer'."
+    )
+    connect: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Zenoh endpoints to connect to (the router), e.g. ['tcp/router:7447'].",
+    )
+    listen: list[str] = Field(
+        default_factory=list, description="Zenoh endpoints to listen on (peers, routers)."
+    )
+    multicast_scouting: bool = Field(
+        False, description="Zenoh multicast scouting (off: it does not cross hosts or Docker)."
+    )
+    shared_memory: bool = Field(
+        False, description="Zenoh shared-memory transport (both ends on one host only)."
+    )
+    zenoh_config: Path | None = Field(
+        None,
+        description="A Zenoh JSON5 config file to start from (TLS, authentication, ACL); the "
+        "fields above are applied on top of it.",
+    )
+    max_message_bytes: int = Field(
+        64 * 2**20, ge=1024, description="Largest message a receiver decodes; larger are rejected."
+    )
+    max_header_bytes: int = Field(
+        2**20, ge=256, description="Largest JSON header a receiver parses; larger are rejected."
+    )
+
+
+class LearnerConfig(BaseModel):
+    """The learner service: where it trains and how it feeds the actors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="Where the learner trains: 'cuda' if available under 'auto'."
+    )
+    publish_every: int = Field(
+        1, ge=1, description="Publish weights every this many policy updates."
+    )
+    ingest_queue: int = Field(
+        256, ge=1, description="Decoded batches waiting for the learner; beyond, the oldest drops."
+    )
+    metrics_every_s: float = Field(
+        2.0, gt=0, description="Publish learner metrics every this many seconds."
+    )
+
+
+class ActorConfig(BaseModel):
+    """The actor service: batch size on the wire, buffering, and restarts under bpp launch."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    steps_per_batch: int = Field(
+        32, ge=1, description="SAC: vector steps per published batch (PPO: ppo.n_steps)."
+    )
+    outbox: int = Field(
+        64, ge=1, description="Batches buffered while the network is slow; then the oldest drops."
+    )
+    threads: int = Field(1, ge=1, description="torch threads of an actor process.")
+    max_restarts: int = Field(
+        100, ge=0, description="bpp launch: restarts of a failed actor before it gives up."
+    )
+    restart_delay_s: float = Field(
+        1.0, ge=0, description="bpp launch: first back-off before restarting an actor (doubles)."
+    )
+
+
 class RunConfig(BaseModel):
     """One training run: environment, algorithm, policy head, budget and outputs.
 
@@ -118,6 +198,13 @@ class RunConfig(BaseModel):
         default_factory=PPOConfig, description="PPO settings (used when algo='ppo')."
     )
     head: HeadConfig = Field(default_factory=HeadConfig, description="The policy head.")
+    transport: TransportConfig = Field(
+        default_factory=TransportConfig, description="Zenoh transport of the services."
+    )
+    learner: LearnerConfig = Field(
+        default_factory=LearnerConfig, description="The learner service."
+    )
+    actor: ActorConfig = Field(default_factory=ActorConfig, description="The actor services.")
     total_steps: int = Field(10_000, ge=1, description="Environment steps to train for.")
     eval_every: int = Field(
         2_000, ge=0, description="Evaluate every this many env steps (0: only at the end)."
