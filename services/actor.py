@@ -38,7 +38,16 @@ from services.config import RunConfig
 from services.messages import TransitionBatch, Weights, from_flat
 from services.policy import build_head, build_policy
 
-__all__ = ["Actor", "EnvGroup", "Episodes", "episode_seed", "evaluate", "wahba_points"]
+__all__ = [
+    "Actor",
+    "EnvGroup",
+    "Episodes",
+    "episode_seed",
+    "evaluate",
+    "run_episodes",
+    "summarize",
+    "wahba_points",
+]
 
 
 def wahba_points(obs: np.ndarray) -> np.ndarray:
@@ -199,12 +208,13 @@ class Actor:
         actor_index: int = 0,
         random_steps: int = 0,
         envs: WahbaBatch | Sequence[gym.Env] | None = None,
+        actor_id: str | None = None,
     ) -> None:
         if envs is None:
             built = make_from_config(config.env)
             envs = built if isinstance(built, WahbaBatch) else [built]
         self.config = config
-        self.actor_id = f"{config.run_id}-actor{actor_index}"
+        self.actor_id = actor_id or f"{config.run_id}-actor{actor_index}"
         self.group = EnvGroup(envs, config.seed, actor_index)
         self.obs_shape = self.group.obs_shape
         self.action_space = self.group.single_action_space
@@ -218,6 +228,7 @@ class Actor:
         self.random_steps = int(random_steps)
         self.steps = 0  # transitions produced
         self.version = -1  # no weights yet
+        self.incarnation = -1  # of the learner that made them
         self.rng = np.random.Generator(
             np.random.PCG64(np.random.SeedSequence([config.seed, actor_index, 2**31]))
         )
@@ -227,11 +238,16 @@ class Actor:
         return self.group.n_envs
 
     def load_weights(self, weights: Weights) -> bool:
-        """Swap in ``weights`` if newer than the current version; returns whether it did."""
-        if weights.version <= self.version:
+        """Swap in ``weights`` if newer than the current ones; returns whether it did.
+
+        Newer means a larger ``(incarnation, version)``: a restarted learner
+        (a larger incarnation) is followed even where its version is lower.
+        """
+        if (weights.incarnation, weights.version) <= (self.incarnation, self.version):
             return False
         self.policy.load_state_dict(from_flat(weights), strict=True)
         self.version = weights.version
+        self.incarnation = weights.incarnation
         return True
 
     def random_actions(self) -> np.ndarray:
@@ -262,11 +278,14 @@ class Actor:
             return action.numpy(), log_prob.numpy(), value.numpy()
         return self.policy.act(x).numpy(), None, None
 
-    def collect(self, n_steps: int) -> TransitionBatch:
+    def collect(self, n_steps: int, warmup: bool | None = None) -> TransitionBatch:
         """Step all envs ``n_steps`` times; returns the ``(n_steps, E)`` batch.
 
-        The batch's ``policy_version`` is the weights version used, or ``-1``
-        if every step was a warm-up step. Finished episodes ride along.
+        ``warmup`` True acts uniformly at random throughout, False with the
+        policy; None (default) takes random actions for the first
+        ``random_steps`` transitions. The batch's ``policy_version`` is the
+        weights version used, or ``-1`` if every step was a warm-up step.
+        Finished episodes ride along.
         """
         if n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {n_steps}")
@@ -284,7 +303,7 @@ class Actor:
         for t in range(n_steps):
             current = self.group.obs
             obs[t] = current
-            if self.steps < self.random_steps:
+            if warmup or (warmup is None and self.steps < self.random_steps):
                 a = self.random_actions()
                 if self.with_info:
                     raise RuntimeError("PPO takes no uniform warm-up steps (random_steps=0)")
@@ -339,19 +358,24 @@ class Actor:
 
 
 @torch.no_grad()
-def evaluate(policy: nn.Module, group: EnvGroup, n_episodes: int) -> dict[str, float]:
-    """Mean return etc. of ``n_episodes`` episodes acting with the mode (``deterministic=True``).
+def run_episodes(policy: nn.Module, group: EnvGroup, n_episodes: int) -> Episodes:
+    """At least ``n_episodes`` episodes acting with the mode (``deterministic=True``).
 
     The group is restarted at episode 0 first, so every evaluation sees the
-    same episodes. Returns ``return_mean``, ``return_std``, ``length_mean``,
-    ``success_rate`` (NaN if the env reports none) and ``angle_error_deg``
-    (NaN if the env reports none).
+    same episodes.
     """
     group.restart([0] * len(group.envs))
     episodes = Episodes.empty()
     while len(episodes.returns) < n_episodes:
         action = policy.act(torch.from_numpy(group.obs), deterministic=True).numpy()
         group.step(action, episodes)
+    return episodes
+
+
+def summarize(episodes: Episodes, n_episodes: int) -> dict[str, float]:
+    """``return_mean``, ``return_std``, ``length_mean``, ``success_rate`` (NaN if the env
+    reports none) and ``angle_error_deg`` (NaN if the env reports none) of the first
+    ``n_episodes`` episodes."""
     returns = np.asarray(episodes.returns[:n_episodes])
     successes = np.asarray(episodes.successes[:n_episodes])
     angles = np.asarray(episodes.angle_errors[:n_episodes])
@@ -364,3 +388,8 @@ def evaluate(policy: nn.Module, group: EnvGroup, n_episodes: int) -> dict[str, f
         if np.isfinite(angles).all()
         else float("nan"),
     }
+
+
+def evaluate(policy: nn.Module, group: EnvGroup, n_episodes: int) -> dict[str, float]:
+    """:func:`summarize` of :func:`run_episodes`: the mode action's mean return etc."""
+    return summarize(run_episodes(policy, group, n_episodes), n_episodes)

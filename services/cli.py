@@ -80,12 +80,162 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- bpp router -------------------------------------------------------------------
+def _add_router(commands: argparse._SubParsersAction) -> None:
+    router = commands.add_parser(
+        "router",
+        help="run a Zenoh router for the services",
+        description="Run a Zenoh router (through zenoh's Python API) until SIGTERM or Ctrl-C.",
+    )
+    router.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default "
+        "tcp/127.0.0.1:7447)",
+    )
+    router.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to peer with, e.g. tcp/router-b:7447 (repeatable)",
+    )
+    router.add_argument(
+        "--zenoh-config", default=None, help="Zenoh JSON5 config to start from (TLS, ACL)"
+    )
+
+
+def _run_router(args: argparse.Namespace) -> int:
+    from services.config import TransportConfig
+    from services.process import service_process
+    from services.router import run_router
+
+    stop = service_process("router", threads=1)
+    try:
+        config = TransportConfig(connect=args.connect, zenoh_config=args.zenoh_config)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    run_router(config, args.listen or ["tcp/127.0.0.1:7447"], stop)
+    return 0
+
+
+# ---- bpp learner ------------------------------------------------------------------
+def _add_learner(commands: argparse._SubParsersAction) -> None:
+    learner = commands.add_parser(
+        "learner",
+        help="run the learner service (SAC or PPO over Zenoh)",
+        description="Train on the transitions actors stream; publish weights and metrics. "
+        "Exits 0 after total_steps env steps, or after a checkpoint on SIGTERM/Ctrl-C.",
+    )
+    _add_config_arguments(learner)
+    mode = learner.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--resume", action="store_true", help="continue the run from its latest checkpoint"
+    )
+    mode.add_argument(
+        "--overwrite", action="store_true", help="delete an existing run of this run_id first"
+    )
+
+
+def _run_learner(args: argparse.Namespace) -> int:
+    from services.learner_service import LearnerService
+    from services.process import service_process
+    from services.transport import ZenohTransport
+
+    config = _load(args)
+    stop = service_process("learner", config.threads)
+    try:
+        transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
+    except ConnectionError as err:
+        print(f"bpp learner: {err}", file=sys.stderr)
+        return 0 if stop.is_set() else 1
+    try:
+        service = LearnerService(config, transport, resume=args.resume, overwrite=args.overwrite)
+        try:
+            summary = service.run(stop)
+        finally:
+            service.close()
+    finally:
+        transport.close()
+    if summary is not None:
+        print(f"final eval (mode action): {_format_eval(summary['eval'])}")
+        print(f"run directory: {summary['run_dir']}")
+    return 0
+
+
+# ---- bpp actor --------------------------------------------------------------------
+def _add_actor(commands: argparse._SubParsersAction) -> None:
+    actor = commands.add_parser(
+        "actor",
+        help="run an actor service (env stepping with the newest weights)",
+        description="Step the run's environments with the newest weights and stream the "
+        "transitions to the learner. Waits while no learner answers.",
+    )
+    _add_config_arguments(actor)
+    actor.add_argument(
+        "--index",
+        type=int,
+        default=None,
+        help="this actor's unique index (default: $BPP_ACTOR_INDEX, else 0)",
+    )
+    actor.add_argument(
+        "--eval", action="store_true", help="evaluate the newest weights instead of training"
+    )
+
+
+def _actor_index(args: argparse.Namespace) -> int:
+    if args.index is not None:
+        index = args.index
+    else:
+        raw = os.environ.get("BPP_ACTOR_INDEX", "0")
+        try:
+            index = int(raw)
+        except ValueError:
+            raise ConfigError(f"BPP_ACTOR_INDEX must be an integer, got {raw!r}") from None
+    if index < 0:
+        raise ConfigError(f"the actor index must be >= 0, got {index}")
+    return index
+
+
+def _run_actor(args: argparse.Namespace) -> int:
+    from services.actor_service import ActorService
+    from services.learner_service import build_eval_group
+    from services.process import service_process
+    from services.transport import ZenohTransport
+
+    config = _load(args)
+    index = _actor_index(args)
+    stop = service_process(f"actor{index}", config.actor.threads)
+    try:
+        transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
+    except ConnectionError as err:
+        print(f"bpp actor: {err}", file=sys.stderr)
+        return 0 if stop.is_set() else 1
+    try:
+        service = ActorService(config, transport, index, evaluation=args.eval)
+        eval_group = build_eval_group(config) if args.eval else None
+        try:
+            service.run(stop, eval_group)
+        finally:
+            service.close()
+            if eval_group is not None:
+                eval_group.close()
+    finally:
+        transport.close()
+    return 0
+
+
 #: name -> (declare arguments, run); the order is the order of ``bpp --help``.
 COMMANDS: dict[
     str,
     tuple[Callable[[argparse._SubParsersAction], None], Callable[[argparse.Namespace], int]],
 ] = {
     "train": (_add_train, _run_train),
+    "router": (_add_router, _run_router),
+    "learner": (_add_learner, _run_learner),
+    "actor": (_add_actor, _run_actor),
 }
 
 

@@ -151,7 +151,18 @@ class LearnerConfig(BaseModel):
         256, ge=1, description="Decoded batches waiting for the learner; beyond, the oldest drops."
     )
     metrics_every_s: float = Field(
-        2.0, gt=0, description="Publish learner metrics every this many seconds."
+        2.0, gt=0, description="Publish metrics every this many seconds (learner and actors)."
+    )
+    evaluate: bool = Field(
+        True,
+        description="Evaluate in the learner every eval_every env steps and at the end (off "
+        "when an eval actor does it: bpp launch --eval-actor).",
+    )
+    max_backlog: int = Field(
+        1_000,
+        ge=1,
+        description="SAC: gradient steps the learner may owe before it skips (and counts) the "
+        "excess; bounds the catch-up after a burst of data.",
     )
 
 
@@ -167,6 +178,9 @@ class ActorConfig(BaseModel):
         64, ge=1, description="Batches buffered while the network is slow; then the oldest drops."
     )
     threads: int = Field(1, ge=1, description="torch threads of an actor process.")
+    eval_interval_s: float = Field(
+        10.0, ge=0, description="An eval actor evaluates newer weights at most this often."
+    )
     max_restarts: int = Field(
         100, ge=0, description="bpp launch: restarts of a failed actor before it gives up."
     )

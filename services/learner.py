@@ -22,6 +22,7 @@ gradient steps, or PPO's rollouts trained on. Version 0 is the initial policy.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -99,16 +100,19 @@ class Learner:
                 f"batch from {batch.actor_id} has observations of shape {batch.obs.shape[2:]},"
                 f" the learner expects {self.obs_shape}"
             )
-        self.transitions_received += batch.size
-        self.recent_returns.extend(batch.episode_return.tolist())
-        self.episodes += int(batch.episode_return.shape[0])
-        if isinstance(self.algo, SAC):
-            return self.algo.add(batch.as_flat())
-        if batch.log_prob is None:
+        if isinstance(self.algo, PPO) and batch.log_prob is None:
             raise ValueError(
                 f"PPO needs log_prob and value; batch from {batch.actor_id} lacks them"
             )
-        return self.algo.add(batch.as_time_major())
+        # Checked first: a refused batch changes no state at all.
+        if isinstance(self.algo, SAC):
+            kept = self.algo.add(batch.as_flat())
+        else:
+            kept = self.algo.add(batch.as_time_major())
+        self.transitions_received += batch.size
+        self.recent_returns.extend(batch.episode_return.tolist())
+        self.episodes += int(batch.episode_return.shape[0])
+        return kept
 
     # ---- learning -----------------------------------------------------------
     def train_step(self, max_updates: int | None = None) -> dict[str, float] | None:
@@ -131,10 +135,12 @@ class Learner:
         self.last_train = metrics
         return metrics
 
-    def weights(self) -> Weights:
+    def weights(self, incarnation: int = 0) -> Weights:
         """The policy's weights at the current version (cached until the next update)."""
-        if self._weights is None or self._weights.version != self.version:
-            self._weights = to_flat(self.algo.policy.state_dict(), self.version)
+        cached = self._weights
+        if cached is None or (cached.version, cached.incarnation) != (self.version, incarnation):
+            flat = to_flat(self.algo.policy.state_dict(), self.version)
+            self._weights = dataclasses.replace(flat, incarnation=incarnation)
         return self._weights
 
     def metrics(self) -> dict[str, float]:

@@ -1,0 +1,308 @@
+"""The actor service: an :class:`~services.actor.Actor` streaming over a :class:`Transport`.
+
+One loop (:meth:`ActorService.run`), built from :meth:`ActorService.step`::
+
+    swap in the newest weights (if any arrived)        never waits for the learner
+    batch = actor.collect(k)                           k = actor.steps_per_batch (PPO: n_steps)
+    outbox.send(encode(batch))                         bounded; the oldest drops, counted
+
+Before its first batch the actor asks the learner for its latest weights
+(``bpp/<run>/weights/latest``), retrying with a back-off and logging
+"waiting for the learner at <endpoint>" every few seconds. After that it
+never blocks on the learner, with one exception that is the definition of
+synchronous PPO (``ppo.max_policy_lag = 0``): once it has sent a rollout
+segment for version ``v`` it waits for a newer version before collecting
+again, since the learner would drop more data of version ``v``.
+
+**Warm-up.** SAC acts uniformly at random until the learner's first update
+(weights version 0 means "not trained yet"), so ``sac.learning_starts``
+counts transitions across all actors, as one SB3 process counts its own.
+
+**Identity.** Actor ``I`` sends as ``actor<I>`` on
+``bpp/<run>/transitions/actor<I>``, numbers its batches ``seq = 0, 1, ...``,
+and draws its policy noise from its own torch generator, seeded from
+``(seed, I)``, so two actors of one run never produce the same stream.
+
+**Evaluation** (``--eval``): instead of training data, the actor runs the
+mode action on ``eval_episodes`` episodes with each newer version (at most
+every ``actor.eval_interval_s``) and publishes them on ``bpp/<run>/eval/<actor>``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.actor import Actor, run_episodes, summarize
+from services.config import RunConfig
+from services.messages import EpisodeReport, MetricsReport, TransitionBatch, Weights
+from services.transport import Outbox, Transport
+from services.wire import (
+    Limits,
+    WireError,
+    decode_weights,
+    encode_episodes,
+    encode_metrics,
+    encode_transitions,
+)
+
+__all__ = ["ActorService", "actor_name"]
+
+_log = logging.getLogger(__name__)
+
+
+def actor_name(index: int) -> str:
+    """The id actor ``index`` sends as: ``actor<index>`` (a Zenoh key segment)."""
+    if index < 0:
+        raise ValueError(f"actor index must be >= 0, got {index}")
+    return f"actor{index}"
+
+
+class ActorService:
+    """An actor, its weights subscription and its outbox; see the module docstring.
+
+    Args:
+        config: the run config.
+        transport: an open transport of the run.
+        index: this actor's unique index.
+        evaluation: run the evaluation loop instead of producing training data.
+        threaded_outbox: send through a background :class:`Outbox` (processes); False
+            sends inline in the caller's thread (single-process mode, deterministic).
+        steps_per_batch: vector steps per batch; default ``actor.steps_per_batch``
+            (PPO: ``ppo.n_steps``).
+        envs: environments to own instead of building ``config.env`` (tests).
+    """
+
+    def __init__(
+        self,
+        config: RunConfig,
+        transport: Transport,
+        index: int,
+        evaluation: bool = False,
+        threaded_outbox: bool = True,
+        steps_per_batch: int | None = None,
+        envs: Any = None,
+    ) -> None:
+        self.config = config
+        self.transport = transport
+        self.index = index
+        self.name = actor_name(index)
+        self.evaluation = evaluation
+        self.limits = Limits.from_config(config.transport)
+        warmup = config.sac.learning_starts if config.algo == "sac" else 0
+        self.actor = Actor(config, index, random_steps=0, envs=envs, actor_id=self.name)
+        self.warmup = warmup > 0
+        self.generator = torch.Generator().manual_seed(
+            int(np.random.SeedSequence([config.seed, index, 7]).generate_state(1)[0])
+        )
+        self.manifest = _manifest(self.actor)
+        self.outbox = Outbox(transport, config.actor.outbox) if threaded_outbox else None
+        self.steps_per_batch = (
+            config.ppo.n_steps if config.algo == "ppo" else (config.actor.steps_per_batch)
+        )
+        self.seq = 0
+        self.sent_version: tuple[int, int] | None = None  # PPO sync: last segment's version
+        self.weights_rejected: dict[str, int] = {}
+        self.weights_loaded = 0
+        self.eval_version: tuple[int, int] | None = None
+        self._latest: Weights | None = None
+        self._lock = threading.Lock()
+        self._started = time.monotonic()
+        self._last_metrics = 0.0
+        transport.subscribe_weights(self._on_weights)
+        transport.declare_alive("actor", self.name)
+
+    # ---- weights ------------------------------------------------------------------
+    def _on_weights(self, payload: bytes) -> None:
+        """Transport thread: decode, validate against our own layout, keep the newest."""
+        try:
+            weights = decode_weights(payload, self.config.run_id, self.manifest, self.limits)
+        except WireError as err:
+            with self._lock:
+                key = str(err.reason)
+                self.weights_rejected[key] = self.weights_rejected.get(key, 0) + 1
+            _log.warning("%s: rejected weights: %s", self.name, err)
+            return
+        with self._lock:
+            if self._latest is None or _stamp(weights) > _stamp(self._latest):
+                self._latest = weights
+
+    def _apply_newest(self) -> bool:
+        with self._lock:
+            latest, self._latest = self._latest, None
+        if latest is not None and self.actor.load_weights(latest):
+            self.weights_loaded += 1
+            return True
+        return False
+
+    def wait_for_weights(self, stop: threading.Event, poll_s: float = 0.5) -> bool:
+        """Ask for the learner's latest weights until some arrive (True) or ``stop`` (False)."""
+        last_log = -1e9
+        delay = 0.1
+        while not stop.is_set():
+            if self._apply_newest():
+                return True
+            payload = self.transport.fetch_weights(timeout_s=poll_s)
+            if payload is not None:
+                self._on_weights(payload)
+                if self._apply_newest():
+                    return True
+            now = time.monotonic()
+            if now - last_log >= 5.0:
+                _log.warning(
+                    "%s: waiting for the learner at %s",
+                    self.name,
+                    ", ".join(self.config.transport.connect) or "(in-process)",
+                )
+                last_log = now
+            stop.wait(delay)
+            delay = min(2 * delay, 2.0)
+        return False
+
+    @property
+    def version(self) -> tuple[int, int]:
+        """``(incarnation, version)`` of the weights in use; ``(-1, -1)`` before any."""
+        return self.actor.incarnation, self.actor.version
+
+    # ---- one iteration ----------------------------------------------------------------
+    def _send(self, channel: str, payload: bytes) -> None:
+        if self.outbox is not None:
+            self.outbox.send(channel, self.name, payload)
+        else:
+            self.transport.put(channel, self.name, payload)
+
+    def must_wait(self) -> bool:
+        """Synchronous PPO: a segment of the current version is out; wait for newer weights."""
+        return (
+            self.config.algo == "ppo"
+            and self.config.ppo.max_policy_lag == 0
+            and self.sent_version == self.version
+        )
+
+    def step(self) -> TransitionBatch | None:
+        """Swap in newer weights, then collect and send one batch; None if it must wait."""
+        self._apply_newest()
+        if self.must_wait():
+            return None
+        warmup = self.warmup and self.actor.version <= 0
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self.generator.get_state())
+            batch = self.actor.collect(self.steps_per_batch, warmup=warmup)
+            self.generator.set_state(torch.get_rng_state())
+        batch = dataclasses.replace(batch, seq=self.seq, incarnation=self.actor.incarnation)
+        self.seq += 1
+        self._send("transitions", encode_transitions(batch, self.config.run_id))
+        if batch.episode_return.size:
+            self._send("episodes", encode_episodes(self._episode_report(batch), self.config.run_id))
+        self.sent_version = self.version
+        return batch
+
+    def _episode_report(self, batch: TransitionBatch) -> EpisodeReport:
+        k = batch.episode_return.shape[0]
+        return EpisodeReport(
+            actor_id=self.name,
+            kind="train",
+            step=self.actor.steps,
+            policy_version=batch.policy_version,
+            incarnation=self.actor.incarnation,
+            returns=batch.episode_return,
+            lengths=batch.episode_length,
+            successes=batch.episode_success,
+            angle_errors=np.full(k, np.nan, dtype=np.float32),
+        )
+
+    def evaluate_newest(self, eval_group: Any) -> bool:
+        """``--eval``: evaluate the newest weights once, if newer than the last evaluated."""
+        self._apply_newest()
+        if self.actor.version < 0 or self.eval_version == self.version:
+            return False
+        n = self.config.eval_episodes
+        episodes = run_episodes(self.actor.policy, eval_group, n)
+        report = EpisodeReport(
+            actor_id=self.name,
+            kind="eval",
+            step=self.actor.steps,
+            policy_version=self.actor.version,
+            incarnation=self.actor.incarnation,
+            returns=np.asarray(episodes.returns[:n], dtype=np.float64),
+            lengths=np.asarray(episodes.lengths[:n], dtype=np.int64),
+            successes=np.asarray(episodes.successes[:n], dtype=np.float32),
+            angle_errors=np.asarray(episodes.angle_errors[:n], dtype=np.float32),
+        )
+        self._send("eval", encode_episodes(report, self.config.run_id))
+        self.eval_version = self.version
+        _log.info(
+            "%s: evaluated version %d: %s", self.name, self.actor.version, summarize(episodes, n)
+        )
+        return True
+
+    def metrics(self) -> dict[str, float]:
+        """What this actor reports on ``bpp/<run>/metrics/<actor>``."""
+        elapsed = max(time.monotonic() - self._started, 1e-9)
+        out = {
+            "steps": float(self.actor.steps),
+            "steps_per_s": self.actor.steps / elapsed,
+            "version": float(self.actor.version),
+            "incarnation": float(self.actor.incarnation),
+            "batches_sent": float(self.seq),
+            "weights_loaded": float(self.weights_loaded),
+        }
+        if self.outbox is not None:
+            out["dropped/outbox"] = float(self.outbox.dropped)
+            out["outbox_len"] = float(len(self.outbox))
+        with self._lock:
+            for reason, count in self.weights_rejected.items():
+                out[f"rejected_weights/{reason}"] = float(count)
+        return out
+
+    def publish_metrics(self, every_s: float) -> None:
+        now = time.monotonic()
+        if now - self._last_metrics < every_s:
+            return
+        self._last_metrics = now
+        report = MetricsReport(
+            source=self.name, step=self.actor.steps, wall_time=time.time(), values=self.metrics()
+        )
+        self._send("metrics", encode_metrics(report, self.config.run_id))
+
+    # ---- the process loop -----------------------------------------------------------
+    def run(self, stop: threading.Event, eval_group: Any = None) -> None:
+        """Until ``stop``: wait for weights, then produce (or evaluate) and publish."""
+        if not self.wait_for_weights(stop):
+            return
+        _log.info("%s: acting with weights version %d", self.name, self.actor.version)
+        metrics_every = self.config.learner.metrics_every_s
+        last_eval = -1e9
+        while not stop.is_set():
+            if self.evaluation:
+                now = time.monotonic()
+                if now - last_eval >= self.config.actor.eval_interval_s and self.evaluate_newest(
+                    eval_group
+                ):
+                    last_eval = now
+                else:
+                    stop.wait(0.05)
+            elif self.step() is None:
+                stop.wait(0.002)  # synchronous PPO: newer weights are on their way
+            self.publish_metrics(metrics_every)
+
+    def close(self) -> None:
+        if self.outbox is not None:
+            self.outbox.close(flush_s=1.0)
+        self.actor.close()
+
+
+def _stamp(weights: Weights) -> tuple[int, int]:
+    return weights.incarnation, weights.version
+
+
+def _manifest(actor: Actor) -> tuple[Any, ...]:
+    from services.messages import to_flat
+
+    return to_flat(actor.policy.state_dict(), 0).manifest

@@ -1,0 +1,489 @@
+"""Transports: how the services of one run exchange frames (opaque ``bytes``).
+
+A :class:`Transport` moves frames made by :mod:`services.wire` on the keys of
+one run (``<run>`` is the run id)::
+
+    bpp/<run>/transitions/<actor>   actor -> learner       transition batches
+    bpp/<run>/episodes/<actor>      actor -> learner, UI   finished training episodes
+    bpp/<run>/eval/<actor>          actor -> learner, UI   evaluation episodes
+    bpp/<run>/metrics/<source>      any -> UI              scalar metrics
+    bpp/<run>/weights               learner -> actors      every published version
+    bpp/<run>/weights/latest        queryable (learner)    the newest version, for joiners
+    bpp/<run>/alive/<role>/<id>     liveliness tokens      who is running
+
+Two implementations share the interface: :class:`ZenohTransport` (Eclipse
+Zenoh 1.x, for ``bpp learner`` / ``bpp actor``) and :class:`InProcessTransport`
+(for ``bpp train`` and tests), which delivers synchronously in the caller's
+thread, so a single-process run stays deterministic.
+
+Subscription handlers run on the transport's own thread (Zenoh's) and must
+be quick: the learner decodes there and queues, the actor keeps only the
+newest weights. A transport never pickles; it does not look inside frames.
+
+**Nothing is dropped silently.** Zenoh's default congestion control drops
+puts under load without a word. Here every put blocks inside Zenoh (the
+``BLOCK`` policy), and the actor never calls put on its own thread: it hands
+frames to an :class:`Outbox`, a bounded queue drained by a sender thread,
+which drops the *oldest* frame when full and counts it. Together with the
+per-actor sequence numbers in every batch (:mod:`services.wire`), each batch
+is either received, counted as dropped by its sender, or counted as lost
+(a gap) by the learner.
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+from services.config import TransportConfig
+
+__all__ = [
+    "CHANNELS",
+    "AliveHandler",
+    "FrameHandler",
+    "InProcessHub",
+    "InProcessTransport",
+    "Outbox",
+    "Transport",
+    "ZenohTransport",
+    "open_zenoh",
+    "zenoh_config",
+]
+
+_log = logging.getLogger(__name__)
+
+#: Channels that carry frames from many sources, one key segment per source.
+CHANNELS = ("transitions", "episodes", "eval", "metrics")
+
+#: ``handler(source, payload)``: ``source`` is the key's last segment (an actor id).
+FrameHandler = Callable[[str, bytes], None]
+#: ``handler(role, ident, alive)``: a liveliness token appeared (True) or went (False).
+AliveHandler = Callable[[str, str, bool], None]
+
+
+def _check_channel(channel: str) -> None:
+    if channel not in CHANNELS:
+        raise ValueError(f"unknown channel {channel!r}; channels: {', '.join(CHANNELS)}")
+
+
+class Transport(abc.ABC):
+    """Frames between the services of the run ``run_id``; see the module docstring."""
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = run_id
+        self.prefix = f"bpp/{run_id}"
+
+    # ---- many-source channels ---------------------------------------------------
+    @abc.abstractmethod
+    def put(self, channel: str, source: str, payload: bytes) -> None:
+        """Send ``payload`` on ``bpp/<run>/<channel>/<source>``; may block while the network is
+        congested (use an :class:`Outbox` where the caller must not block)."""
+
+    @abc.abstractmethod
+    def subscribe(self, channel: str, handler: FrameHandler) -> None:
+        """Call ``handler(source, payload)`` for every frame on ``channel``, from all sources."""
+
+    # ---- weights ------------------------------------------------------------------
+    @abc.abstractmethod
+    def publish_weights(self, payload: bytes) -> None:
+        """Send a weights frame to every subscriber, and serve it as the latest to queries."""
+
+    @abc.abstractmethod
+    def subscribe_weights(self, handler: Callable[[bytes], None]) -> None:
+        """Call ``handler(payload)`` for every weights frame published from now on."""
+
+    @abc.abstractmethod
+    def fetch_weights(self, timeout_s: float) -> bytes | None:
+        """The learner's latest weights frame, asked for now (for an actor that joins), or
+        None if no learner answered within ``timeout_s``."""
+
+    # ---- liveliness -----------------------------------------------------------------
+    @abc.abstractmethod
+    def declare_alive(self, role: str, ident: str) -> None:
+        """Announce ``bpp/<run>/alive/<role>/<ident>`` for as long as this transport is open."""
+
+    @abc.abstractmethod
+    def watch_alive(self, handler: AliveHandler) -> None:
+        """Call ``handler(role, ident, alive)`` for tokens present now and every later change."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Undeclare everything and release the connection; idempotent."""
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---- in-process ---------------------------------------------------------------------------
+class InProcessHub:
+    """The shared "network" of :class:`InProcessTransport` s: subscribers and tokens by run."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subscribers: dict[str, list[FrameHandler]] = {}
+        self.latest_weights: dict[str, bytes] = {}
+        self.tokens: set[str] = set()
+        self.alive_watchers: list[tuple[str, AliveHandler]] = []
+
+
+class InProcessTransport(Transport):
+    """Delivery by direct calls, in the caller's thread, in order; for one process.
+
+    Transports made on the same :class:`InProcessHub` see each other, and only
+    within one run id, as Zenoh sessions on one router do.
+    """
+
+    def __init__(self, run_id: str, hub: InProcessHub | None = None) -> None:
+        super().__init__(run_id)
+        self.hub = hub or InProcessHub()
+        self._tokens: list[str] = []
+        self._closed = False
+
+    def _deliver(self, topic: str, source: str, payload: bytes) -> None:
+        with self.hub.lock:
+            handlers = list(self.hub.subscribers.get(topic, ()))
+        for handler in handlers:
+            handler(source, payload)
+
+    def put(self, channel: str, source: str, payload: bytes) -> None:
+        _check_channel(channel)
+        self._deliver(f"{self.prefix}/{channel}", source, payload)
+
+    def subscribe(self, channel: str, handler: FrameHandler) -> None:
+        _check_channel(channel)
+        with self.hub.lock:
+            self.hub.subscribers.setdefault(f"{self.prefix}/{channel}", []).append(handler)
+
+    def publish_weights(self, payload: bytes) -> None:
+        with self.hub.lock:
+            self.hub.latest_weights[self.run_id] = payload
+        self._deliver(f"{self.prefix}/weights", "", payload)
+
+    def subscribe_weights(self, handler: Callable[[bytes], None]) -> None:
+        with self.hub.lock:
+            self.hub.subscribers.setdefault(f"{self.prefix}/weights", []).append(
+                lambda _source, payload: handler(payload)
+            )
+
+    def fetch_weights(self, timeout_s: float) -> bytes | None:
+        with self.hub.lock:
+            return self.hub.latest_weights.get(self.run_id)
+
+    def declare_alive(self, role: str, ident: str) -> None:
+        key = f"{self.prefix}/alive/{role}/{ident}"
+        with self.hub.lock:
+            self.hub.tokens.add(key)
+            watchers = list(self.hub.alive_watchers)
+        self._tokens.append(key)
+        self._notify(watchers, key, True)
+
+    def watch_alive(self, handler: AliveHandler) -> None:
+        with self.hub.lock:
+            self.hub.alive_watchers.append((self.prefix, handler))
+            present = sorted(t for t in self.hub.tokens if t.startswith(self.prefix + "/alive/"))
+        for key in present:
+            self._notify([(self.prefix, handler)], key, True)
+
+    @staticmethod
+    def _notify(watchers: list[tuple[str, AliveHandler]], key: str, alive: bool) -> None:
+        prefix, _, rest = key.partition("/alive/")
+        role, _, ident = rest.partition("/")
+        for watched, handler in watchers:
+            if watched == prefix:
+                handler(role, ident, alive)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with self.hub.lock:
+            for key in self._tokens:
+                self.hub.tokens.discard(key)
+            watchers = list(self.hub.alive_watchers)
+        for key in self._tokens:
+            self._notify(watchers, key, False)
+
+
+# ---- Zenoh ----------------------------------------------------------------------------------
+def zenoh_config(
+    config: TransportConfig, mode: str | None = None, listen: list[str] | None = None
+) -> Any:
+    """The ``zenoh.Config`` of ``config`` (``mode``/``listen`` override it, for a router).
+
+    Starts from ``config.zenoh_config`` (a JSON5 file: TLS, authentication,
+    access control) when given. A client keeps retrying its router once
+    connected (``connect/retry``), so a restarted router is rejoined.
+    """
+    import zenoh
+
+    if config.zenoh_config is not None:
+        if not config.zenoh_config.is_file():
+            raise ValueError(f"transport.zenoh_config {str(config.zenoh_config)!r} does not exist")
+        conf = zenoh.Config.from_file(str(config.zenoh_config))
+    else:
+        conf = zenoh.Config()
+    settings: dict[str, Any] = {
+        "mode": mode or config.mode,
+        "scouting/multicast/enabled": config.multicast_scouting,
+        "transport/shared_memory/enabled": config.shared_memory,
+        "connect/exit_on_failure": False,
+        "connect/retry": {
+            "period_init_ms": 100,
+            "period_max_ms": 1000,
+            "period_increase_factor": 2,
+        },
+    }
+    endpoints = listen if listen is not None else config.listen
+    if endpoints:
+        settings["listen/endpoints"] = endpoints
+    if config.connect and (mode or config.mode) != "router":
+        settings["connect/endpoints"] = config.connect
+    for key, value in settings.items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def open_zenoh(
+    config: TransportConfig,
+    deadline_s: float | None = None,
+    stop: threading.Event | None = None,
+    log_every_s: float = 5.0,
+) -> Any:
+    """``zenoh.open`` with retries while the router is not up yet.
+
+    Logs "waiting for the router at <endpoint>" every ``log_every_s``. Gives
+    up (ConnectionError) after ``deadline_s`` seconds (None: keep trying) or
+    once ``stop`` is set.
+    """
+    import zenoh
+
+    start = time.monotonic()
+    last_log = -log_every_s
+    delay = 0.1
+    while True:
+        try:
+            return zenoh.open(zenoh_config(config))
+        except zenoh.ZError as err:
+            waited = time.monotonic() - start
+            if deadline_s is not None and waited >= deadline_s:
+                raise ConnectionError(
+                    f"no Zenoh router at {', '.join(config.connect)} after {waited:.0f} s: {err}"
+                ) from None
+            if waited - last_log >= log_every_s:
+                _log.warning("waiting for the router at %s", ", ".join(config.connect))
+                last_log = waited
+        if stop is not None and stop.wait(delay):
+            raise ConnectionError("stopped while waiting for the router")
+        if stop is None:
+            time.sleep(delay)
+        delay = min(2 * delay, 1.0)
+
+
+class ZenohTransport(Transport):
+    """The run's keys on a Zenoh session (client of a router, or peer).
+
+    Weights are served by a queryable on ``bpp/<run>/weights/latest``, which
+    answers with the newest frame given to :meth:`publish_weights`.
+    """
+
+    def __init__(self, run_id: str, session: Any) -> None:
+        import zenoh
+
+        super().__init__(run_id)
+        self._zenoh = zenoh
+        self.session = session
+        self._entities: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._latest: bytes | None = None
+        self._queryable: Any = None
+        self._lock = threading.Lock()
+        self._closed = False
+
+    @classmethod
+    def open(
+        cls,
+        run_id: str,
+        config: TransportConfig,
+        deadline_s: float | None = None,
+        stop: threading.Event | None = None,
+    ) -> ZenohTransport:
+        """Connect as ``config`` says (see :func:`open_zenoh`)."""
+        return cls(run_id, open_zenoh(config, deadline_s, stop))
+
+    def _publisher(self, key: str) -> Any:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key, congestion_control=self._zenoh.CongestionControl.BLOCK
+            )
+            self._publishers[key] = pub
+        return pub
+
+    def put(self, channel: str, source: str, payload: bytes) -> None:
+        _check_channel(channel)
+        self._publisher(f"{self.prefix}/{channel}/{source}").put(payload)
+
+    def subscribe(self, channel: str, handler: FrameHandler) -> None:
+        _check_channel(channel)
+
+        def on_sample(sample: Any) -> None:
+            source = str(sample.key_expr).rsplit("/", 1)[1]
+            handler(source, sample.payload.to_bytes())
+
+        self._entities.append(
+            self.session.declare_subscriber(f"{self.prefix}/{channel}/*", on_sample)
+        )
+
+    def publish_weights(self, payload: bytes) -> None:
+        with self._lock:
+            self._latest = payload
+            if self._queryable is None:
+                self._queryable = self.session.declare_queryable(
+                    f"{self.prefix}/weights/latest", self._answer
+                )
+                self._entities.append(self._queryable)
+        self._publisher(f"{self.prefix}/weights").put(payload)
+
+    def _answer(self, query: Any) -> None:
+        with self._lock:
+            latest = self._latest
+        if latest is not None:
+            query.reply(f"{self.prefix}/weights/latest", latest)
+
+    def subscribe_weights(self, handler: Callable[[bytes], None]) -> None:
+        self._entities.append(
+            self.session.declare_subscriber(
+                f"{self.prefix}/weights", lambda sample: handler(sample.payload.to_bytes())
+            )
+        )
+
+    def fetch_weights(self, timeout_s: float) -> bytes | None:
+        replies = self.session.get(f"{self.prefix}/weights/latest", timeout=timeout_s)
+        newest = None
+        for reply in replies:
+            if reply.ok is not None:
+                newest = reply.ok.payload.to_bytes()
+        return newest
+
+    def declare_alive(self, role: str, ident: str) -> None:
+        self._entities.append(
+            self.session.liveliness().declare_token(f"{self.prefix}/alive/{role}/{ident}")
+        )
+
+    def watch_alive(self, handler: AliveHandler) -> None:
+        def on_sample(sample: Any) -> None:
+            rest = str(sample.key_expr)[len(self.prefix) + len("/alive/") :]
+            role, _, ident = rest.partition("/")
+            handler(role, ident, sample.kind == self._zenoh.SampleKind.PUT)
+
+        self._entities.append(
+            self.session.liveliness().declare_subscriber(
+                f"{self.prefix}/alive/**", on_sample, history=True
+            )
+        )
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for entity in [*self._entities, *self._publishers.values()]:
+            try:
+                entity.undeclare()
+            except Exception as err:  # a session already closing; close it anyway
+                _log.debug("undeclare failed: %s", err)
+        self.session.close()
+
+
+# ---- the actor's outbox -------------------------------------------------------------------
+class Outbox:
+    """A bounded queue of frames and the thread that puts them, so the caller never blocks.
+
+    :meth:`send` enqueues and returns at once; when ``capacity`` frames are
+    waiting, the oldest is dropped and counted in :attr:`dropped` (per
+    channel in :attr:`dropped_by_channel`). :attr:`sent` counts frames handed
+    to the transport. :meth:`close` gives the sender ``flush_s`` seconds to
+    empty the queue, then counts what is left as dropped.
+    """
+
+    def __init__(self, transport: Transport, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"outbox capacity must be >= 1, got {capacity}")
+        self.transport = transport
+        self.capacity = capacity
+        self._queue: deque[tuple[str, str, bytes]] = deque()
+        self._cond = threading.Condition()
+        self._stopping = False
+        self.sent = 0
+        self.dropped = 0
+        self.dropped_by_channel: dict[str, int] = {}
+        self.errors = 0
+        self._busy = False
+        self._thread = threading.Thread(target=self._run, name="bpp-outbox", daemon=True)
+        self._thread.start()
+
+    def send(self, channel: str, source: str, payload: bytes) -> None:
+        _check_channel(channel)
+        with self._cond:
+            if len(self._queue) >= self.capacity:
+                old_channel = self._queue.popleft()[0]
+                self._count_drop(old_channel)
+            self._queue.append((channel, source, payload))
+            self._cond.notify()
+
+    def _count_drop(self, channel: str) -> None:
+        self.dropped += 1
+        self.dropped_by_channel[channel] = self.dropped_by_channel.get(channel, 0) + 1
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._queue) + int(self._busy)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._stopping:
+                    self._cond.wait()
+                if not self._queue:
+                    return
+                item = self._queue.popleft()
+                self._busy = True
+            try:
+                self.transport.put(*item)
+                self.sent += 1
+            except Exception as err:  # a closed or broken session: count it, keep going
+                self.errors += 1
+                self._count_drop(item[0])
+                _log.warning("put on %s failed: %s", item[0], err)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait until every queued frame is put (True) or ``timeout_s`` passes (False)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._queue or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def close(self, flush_s: float = 2.0) -> None:
+        self.flush(flush_s)
+        with self._cond:
+            self._stopping = True
+            while self._queue:
+                self._count_drop(self._queue.popleft()[0])
+            self._cond.notify_all()
+        self._thread.join(timeout=flush_s)
