@@ -1,11 +1,21 @@
-"""The two messages between actors and the learner: :class:`TransitionBatch` and :class:`Weights`.
+"""The messages of a run: :class:`TransitionBatch`, :class:`Weights`, :class:`EpisodeReport`
+and :class:`MetricsReport`.
 
 Each is defined once, in the shape it has on the wire: a small header of JSON
 scalars (``header()``) plus named numpy arrays of fixed dtypes (``arrays()``),
-which a transport writes as raw little-endian bytes after the header. Nothing
-here pickles; :meth:`validate` checks every dtype and shape, and the
-constructors of both call it, so a malformed message fails where it is built
-or decoded, not inside the learner.
+which :mod:`services.wire` writes as raw little-endian bytes after the header.
+Nothing here pickles; :meth:`validate` checks every dtype and shape, and every
+constructor calls it, so a malformed message fails where it is built or
+decoded, not inside the learner.
+
+**Versions.** A learner numbers its weights ``version = 0, 1, 2, ...`` within
+one *incarnation* (its run epoch: a restarted learner starts a new one, and
+may start again at version 0). Weights supersede others when their
+``(incarnation, version)`` is greater, compared lexicographically
+(:attr:`Weights.stamp`). Batches and episode reports carry the stamp of the
+weights that produced them; ``policy_version = -1`` marks uniform warm-up
+actions. Each actor numbers its batches ``seq = 0, 1, 2, ...`` (one per batch
+sent), so the learner can count a gap as lost batches.
 
 Array layout of a transition batch: time-major ``T`` steps by ``E`` envs::
 
@@ -21,22 +31,40 @@ Array layout of a transition batch: time-major ``T`` steps by ``E`` envs::
 Finished episodes travel with the batch as ``episode_return`` (float64),
 ``episode_length`` (int64) and ``episode_success`` (float32: 1, 0, or NaN
 where the task reports no success), each ``(K,)``.
+
+Array layout of an episode report, ``K`` finished episodes::
+
+    returns       (K,)   float64
+    lengths       (K,)   int64
+    successes     (K,)   float32   1, 0, or NaN (not reported)
+    angle_errors  (K,)   float32   radians, NaN where not reported
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from numbers import Integral, Real
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["SCHEMA_VERSION", "TensorSpec", "TransitionBatch", "Weights", "from_flat", "to_flat"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "EpisodeReport",
+    "MetricsReport",
+    "TensorSpec",
+    "TransitionBatch",
+    "Weights",
+    "from_flat",
+    "to_flat",
+]
 
-#: Version of both message layouts; bump on any change of fields or meaning.
-SCHEMA_VERSION = 1
+#: Version of the message layouts; bump on any change of fields or meaning.
+SCHEMA_VERSION = 2
 
 _TRANSITION_FLOATS = ("obs", "next_obs", "action", "reward")
 _TRANSITION_FLAGS = ("terminated", "truncated")
@@ -46,14 +74,47 @@ _EPISODE_DTYPES = {
     "episode_length": np.int64,
     "episode_success": np.float32,
 }
+_REPORT_DTYPES = {
+    "returns": np.float64,
+    "lengths": np.int64,
+    "successes": np.float32,
+    "angle_errors": np.float32,
+}
+
+
+def _check_int(owner: str, name: str, value: Any, minimum: int) -> None:
+    """ValueError unless ``value`` is an integer (not a bool) of at least ``minimum``."""
+    if not isinstance(value, Integral) or isinstance(value, bool):
+        raise ValueError(f"{owner}.{name} must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{owner}.{name} must be >= {minimum}, got {value}")
+
+
+def _check_str(owner: str, name: str, value: Any) -> None:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{owner}.{name} must be a non-empty str, got {value!r}")
+
+
+def _check_arrays(owner: str, obj: Any, expect: Mapping[str, tuple[tuple[int, ...], Any]]) -> None:
+    """ValueError naming the first of ``expect``'s fields that is not such an array."""
+    for name, (shape, dtype) in expect.items():
+        a = getattr(obj, name)
+        if not isinstance(a, np.ndarray):
+            raise ValueError(f"{owner}.{name} must be a numpy array, got {type(a).__name__}")
+        if a.dtype != dtype or a.shape != shape:
+            raise ValueError(
+                f"{owner}.{name} must be {np.dtype(dtype).name} of shape {shape}, "
+                f"got {a.dtype.name} of shape {a.shape}"
+            )
 
 
 @dataclass(frozen=True)
 class TransitionBatch:
-    """``T x E`` transitions from one actor, acting with weights ``policy_version``.
+    """``T x E`` transitions from one actor, acting with weights ``(incarnation, policy_version)``.
 
     ``policy_version`` is ``-1`` for steps taken with uniform random
-    warm-up actions (no policy involved). See the module docstring for the arrays.
+    warm-up actions (no policy involved). ``seq`` is the actor's batch counter
+    (0, 1, 2, ... per ``actor_id``). See the module docstring for the arrays.
     """
 
     actor_id: str
@@ -69,6 +130,8 @@ class TransitionBatch:
     episode_return: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
     episode_length: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     episode_success: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    seq: int = 0
+    incarnation: int = 0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -89,7 +152,16 @@ class TransitionBatch:
         return int(self.reward.size)
 
     def validate(self) -> None:
-        """ValueError naming the first field whose dtype or shape is wrong."""
+        """ValueError naming the first field whose type, dtype, shape or value is wrong."""
+        owner = "TransitionBatch"
+        _check_str(owner, "actor_id", self.actor_id)
+        _check_int(owner, "policy_version", self.policy_version, -1)
+        _check_int(owner, "seq", self.seq, 0)
+        _check_int(owner, "incarnation", self.incarnation, 0)
+        for name in ("reward", "obs", "action", "episode_return"):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray):
+                raise ValueError(f"{owner}.{name} must be a numpy array, got {type(a).__name__}")
         if self.reward.ndim != 2:
             raise ValueError(f"reward must be (T, E), got shape {self.reward.shape}")
         T, E = self.reward.shape
@@ -112,22 +184,16 @@ class TransitionBatch:
         k = self.episode_return.shape[0] if self.episode_return.ndim == 1 else -1
         for name, dtype in _EPISODE_DTYPES.items():
             expect[name] = ((k,), dtype)
-        for name, (shape, dtype) in expect.items():
-            a = getattr(self, name)
-            if not isinstance(a, np.ndarray):
-                raise ValueError(f"TransitionBatch.{name} must be a numpy array, got {type(a)}")
-            if a.dtype != dtype or a.shape != shape:
-                raise ValueError(
-                    f"TransitionBatch.{name} must be {np.dtype(dtype).name} of shape {shape}, "
-                    f"got {a.dtype.name} of shape {a.shape}"
-                )
+        _check_arrays(owner, self, expect)
 
     def header(self) -> dict[str, Any]:
-        """The JSON part: schema version, who sent it, and which weights produced it."""
+        """The JSON part: schema version, who sent it (and its batch number), which weights."""
         return {
             "schema_version": SCHEMA_VERSION,
             "actor_id": self.actor_id,
-            "policy_version": self.policy_version,
+            "seq": int(self.seq),
+            "policy_version": int(self.policy_version),
+            "incarnation": int(self.incarnation),
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -169,21 +235,28 @@ class TensorSpec:
 
     @property
     def numel(self) -> int:
-        return int(np.prod(self.shape, dtype=np.int64))
+        """Number of elements (exact: Python integers, no int64 overflow)."""
+        return math.prod(self.shape)
 
 
 @dataclass(frozen=True)
 class Weights:
-    """A policy's parameters as one flat float32 buffer plus a manifest; versions only grow.
+    """A policy's parameters as one flat float32 buffer plus a manifest.
 
     ``data`` is ``(total,)`` float32; tensor ``spec.name`` is
     ``data[spec.offset : spec.offset + spec.numel].reshape(spec.shape)``. The
     manifest covers the buffer exactly, in order, without gaps.
+
+    ``version`` grows within one learner ``incarnation``; an actor takes
+    weights whose :attr:`stamp` ``(incarnation, version)`` is greater than the
+    one it holds, so a restarted learner's version 0 supersedes the old
+    learner's last version.
     """
 
     version: int
     manifest: tuple[TensorSpec, ...]
     data: np.ndarray
+    incarnation: int = 0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -194,8 +267,8 @@ class Weights:
             raise ValueError("Weights.data must be a float32 numpy array")
         if self.data.ndim != 1:
             raise ValueError(f"Weights.data must be 1-D, got shape {self.data.shape}")
-        if self.version < 0:
-            raise ValueError(f"Weights.version must be >= 0, got {self.version}")
+        _check_int("Weights", "version", self.version, 0)
+        _check_int("Weights", "incarnation", self.incarnation, 0)
         offset = 0
         names = set()
         for spec in self.manifest:
@@ -213,11 +286,17 @@ class Weights:
                 f"Weights manifest covers {offset} floats but the buffer has {self.data.size}"
             )
 
+    @property
+    def stamp(self) -> tuple[int, int]:
+        """``(incarnation, version)``: weights with a greater stamp supersede (lexicographic)."""
+        return (int(self.incarnation), int(self.version))
+
     def header(self) -> dict[str, Any]:
-        """The JSON part: schema version, version, manifest."""
+        """The JSON part: schema version, incarnation, version, manifest."""
         return {
             "schema_version": SCHEMA_VERSION,
-            "version": self.version,
+            "version": int(self.version),
+            "incarnation": int(self.incarnation),
             "manifest": [
                 {"name": s.name, "shape": list(s.shape), "offset": s.offset} for s in self.manifest
             ],
@@ -231,7 +310,114 @@ class Weights:
         return int(self.data.nbytes)
 
 
-def to_flat(state_dict: Mapping[str, Tensor], version: int) -> Weights:
+@dataclass(frozen=True)
+class EpisodeReport:
+    """``K`` episodes that one actor finished, for training statistics or an evaluation.
+
+    ``kind`` is ``"train"`` (episodes of the training envs) or ``"eval"``
+    (mode-action evaluation episodes); ``step`` is the sender's env-step count
+    when it sent the report; ``(incarnation, policy_version)`` names the
+    weights that acted (``policy_version = -1``: warm-up actions). Arrays: see
+    the module docstring.
+    """
+
+    actor_id: str
+    kind: Literal["train", "eval"]
+    step: int
+    policy_version: int
+    incarnation: int
+    returns: np.ndarray
+    lengths: np.ndarray
+    successes: np.ndarray
+    angle_errors: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def size(self) -> int:
+        """``K``, episodes reported."""
+        return int(self.returns.shape[0])
+
+    def validate(self) -> None:
+        """ValueError naming the first field whose type, dtype, shape or value is wrong."""
+        owner = "EpisodeReport"
+        _check_str(owner, "actor_id", self.actor_id)
+        if self.kind not in ("train", "eval"):
+            raise ValueError(f"{owner}.kind must be 'train' or 'eval', got {self.kind!r}")
+        _check_int(owner, "step", self.step, 0)
+        _check_int(owner, "policy_version", self.policy_version, -1)
+        _check_int(owner, "incarnation", self.incarnation, 0)
+        if not isinstance(self.returns, np.ndarray):
+            raise ValueError(f"{owner}.returns must be a numpy array, got {type(self.returns)}")
+        k = self.returns.shape[0] if self.returns.ndim == 1 else -1
+        _check_arrays(owner, self, {name: ((k,), dtype) for name, dtype in _REPORT_DTYPES.items()})
+
+    def header(self) -> dict[str, Any]:
+        """The JSON part: schema version, sender, kind, step and weights stamp."""
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "actor_id": self.actor_id,
+            "kind": self.kind,
+            "step": int(self.step),
+            "policy_version": int(self.policy_version),
+            "incarnation": int(self.incarnation),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The array part, in a fixed order."""
+        return {name: getattr(self, name) for name in _REPORT_DTYPES}
+
+
+@dataclass(frozen=True)
+class MetricsReport:
+    """Named scalar metrics of one ``source`` (``"learner"``, ``"actor3"``) at ``step``.
+
+    ``wall_time`` is unix seconds. ``values`` maps names to floats; NaN and
+    inf are allowed here (the wire carries both as ``null``, which decodes to
+    NaN). The constructor stores ``values`` as a fresh ``dict[str, float]``.
+    """
+
+    source: str
+    step: int
+    wall_time: float
+    values: dict[str, float]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.values, Mapping):
+            object.__setattr__(self, "values", dict(self.values))
+        self.validate()
+        object.__setattr__(self, "values", {k: float(v) for k, v in self.values.items()})
+
+    def validate(self) -> None:
+        """ValueError naming the first field whose type or value is wrong."""
+        owner = "MetricsReport"
+        _check_str(owner, "source", self.source)
+        _check_int(owner, "step", self.step, 0)
+        if not isinstance(self.wall_time, Real) or not math.isfinite(self.wall_time):
+            raise ValueError(f"{owner}.wall_time must be a finite float, got {self.wall_time!r}")
+        if not isinstance(self.values, dict):
+            raise ValueError(f"{owner}.values must be a dict, got {type(self.values).__name__}")
+        for name, value in self.values.items():
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"{owner}.values keys must be non-empty str, got {name!r}")
+            if not isinstance(value, Real) or isinstance(value, bool):
+                raise ValueError(
+                    f"{owner}.values[{name!r}] must be a real number, got {type(value).__name__}"
+                )
+
+    def header(self) -> dict[str, Any]:
+        """The JSON part (non-finite values as ``None``)."""
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "source": self.source,
+            "step": int(self.step),
+            "wall_time": float(self.wall_time),
+            "values": {k: (v if math.isfinite(v) else None) for k, v in self.values.items()},
+        }
+
+
+def to_flat(state_dict: Mapping[str, Tensor], version: int, incarnation: int = 0) -> Weights:
     """Pack a module's ``state_dict`` (all float32 tensors) into :class:`Weights`.
 
     The buffer is a copy: later updates of the module do not change it.
@@ -246,7 +432,7 @@ def to_flat(state_dict: Mapping[str, Tensor], version: int) -> Weights:
     data = np.empty(offset, dtype=np.float32)
     for spec, t in zip(manifest, state_dict.values(), strict=True):
         data[spec.offset : spec.offset + spec.numel] = t.detach().reshape(-1).cpu().numpy()
-    return Weights(version=version, manifest=tuple(manifest), data=data)
+    return Weights(version=version, manifest=tuple(manifest), data=data, incarnation=incarnation)
 
 
 def from_flat(weights: Weights) -> dict[str, Tensor]:

@@ -1,0 +1,704 @@
+"""The wire codec: every message of :mod:`services.messages` to bytes and back, validated.
+
+A frame is::
+
+    offset 0   magic  b"BPPW"                        4 bytes
+           4   schema version (SCHEMA_VERSION)       u16 little-endian
+           6   message kind (:class:`Kind`)          u16
+           8   header length H                       u32
+          12   header: H bytes of UTF-8 JSON
+      12 + H   zero padding up to S = align64(12 + H), the start of the array region
+           S   the arrays, raw little-endian, in the header's order; array i starts at
+               S + offset_i, where offset_0 = 0 and offset_i = align64(offset_{i-1} + nbytes_{i-1}),
+               the gaps zero; the frame ends where the last array ends (at S without arrays)
+
+The header is one JSON object: the message's scalar fields (``run_id`` and
+those of its ``header()``, less ``schema_version``) plus ``arrays``, a list of
+``{"name", "dtype", "shape", "offset", "nbytes"}`` with ``offset`` counted
+from the start of the array region. Array offsets are multiples of 64 from the
+frame start, so a frame in a 64-aligned buffer has 64-aligned arrays. The
+layout is canonical: one message has exactly one encoding, and a decoder
+rejects any other (misplaced arrays, gaps, non-zero padding, trailing bytes).
+
+**Decoding** checks, in this order and before any array is read: the frame
+size cap, the prefix (magic, version, kind), the header size cap, the header
+JSON against a strict pydantic model of flat fields (no coercion, no unknown
+keys; its JSON parser has a nesting limit), the run id, the sender id
+(:data:`ACTOR_ID_PATTERN`, and equal to the key's last segment when given),
+the counters, each array's dtype (each field has exactly one), shape (against
+the receiver's :class:`TransitionSpec` or weights manifest), byte count
+(shape times item size) and place, then the frame's length and padding. Only
+then are the arrays made (read-only, zero-copy ``np.frombuffer`` views of the
+input) and their values checked: finite floats, 0/1 bools, unit quaternions in
+a Bingham head's slot, 0/1/NaN successes. Every failure raises
+:class:`WireError` with a :class:`Reason`; passing an object without the
+buffer protocol is a caller's bug and raises ``TypeError``.
+
+Nothing here pickles or evaluates input.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import re
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from services.messages import (
+    SCHEMA_VERSION,
+    EpisodeReport,
+    MetricsReport,
+    TensorSpec,
+    TransitionBatch,
+    Weights,
+)
+
+if TYPE_CHECKING:
+    from services.config import TransportConfig
+
+__all__ = [
+    "ACTOR_ID_PATTERN",
+    "ALIGNMENT",
+    "MAGIC",
+    "QUATERNION_TOLERANCE",
+    "Kind",
+    "Limits",
+    "Reason",
+    "TransitionSpec",
+    "WireError",
+    "decode_episodes",
+    "decode_metrics",
+    "decode_transitions",
+    "decode_weights",
+    "encode_episodes",
+    "encode_metrics",
+    "encode_transitions",
+    "encode_weights",
+]
+
+MAGIC = b"BPPW"
+#: Arrays start at multiples of this many bytes from the frame start.
+ALIGNMENT = 64
+#: Actor ids and metric sources are Zenoh key segments: no ``/``, ``*``, ``$``, ``?``, ``#``.
+ACTOR_ID_PATTERN: str = r"^[A-Za-z0-9_-]+$"
+#: Largest ``| 1 - ||q|| |`` accepted for a quaternion in a Bingham head's action slot.
+QUATERNION_TOLERANCE = 1e-3
+
+_PREFIX = struct.Struct("<4sHHI")
+_ID = re.compile(ACTOR_ID_PATTERN)
+_ZEROS = bytes(ALIGNMENT)
+#: The dtypes a frame may hold, by their header names (all little-endian).
+_DTYPES = {
+    "float32": np.dtype("<f4"),
+    "float64": np.dtype("<f8"),
+    "int64": np.dtype("<i8"),
+    "bool": np.dtype("?"),
+}
+_DTYPE_NAMES = {np.dtype(np.float32): "float32", np.dtype(np.float64): "float64",
+                np.dtype(np.int64): "int64", np.dtype(np.bool_): "bool"}  # fmt: skip
+_BOUNDS = ((1 - QUATERNION_TOLERANCE) ** 2, (1 + QUATERNION_TOLERANCE) ** 2)
+
+
+class Kind(enum.IntEnum):
+    """The message kind code in a frame's prefix."""
+
+    TRANSITIONS = 1
+    WEIGHTS = 2
+    EPISODES = 3
+    METRICS = 4
+
+
+class Reason(enum.StrEnum):
+    """Why a frame was rejected."""
+
+    TOO_LARGE = "too_large"  # frame over Limits.max_message_bytes
+    HEADER_TOO_LARGE = "header_too_large"  # header over Limits.max_header_bytes
+    TRUNCATED = "truncated"  # frame shorter than its prefix, header or arrays say
+    TRAILING_BYTES = "trailing_bytes"  # bytes after the last array
+    BAD_MAGIC = "bad_magic"
+    BAD_VERSION = "bad_version"  # another schema version
+    BAD_KIND = "bad_kind"  # unknown kind, or not the kind this decoder reads
+    BAD_HEADER = "bad_header"  # not JSON, wrong JSON types, an array listed twice
+    MISSING_FIELD = "missing_field"  # a header field or an array absent
+    UNEXPECTED_FIELD = "unexpected_field"  # a header field or array that does not belong
+    WRONG_RUN = "wrong_run"  # another run's message
+    BAD_ACTOR_ID = "bad_actor_id"  # not a key segment, or not the key's sender
+    BAD_DTYPE = "bad_dtype"  # not the one dtype the array must have
+    BAD_SIZE = "bad_size"  # byte count is not shape times item size
+    BAD_SHAPE = "bad_shape"  # not the shape the receiver expects
+    BAD_LAYOUT = "bad_layout"  # an array not where the canonical layout puts it, non-zero padding
+    NON_FINITE = "non_finite"  # NaN or inf where values must be finite
+    NOT_UNIT_QUATERNION = "not_unit_quaternion"  # a Bingham slot off the unit sphere
+    BAD_MANIFEST = "bad_manifest"  # a weights manifest that does not tile or does not match
+    BAD_VALUE = "bad_value"  # a counter, flag, kind or statistic out of its range
+
+
+class WireError(ValueError):
+    """A rejected frame: ``reason`` says which check failed, ``detail`` what was found."""
+
+    def __init__(self, reason: Reason, detail: str) -> None:
+        self.reason = Reason(reason)
+        self.detail = detail
+        super().__init__(f"{self.reason}: {detail}")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(self), (self.reason, self.detail))
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Size caps a receiver applies before parsing anything (bytes)."""
+
+    max_message_bytes: int = 64 * 2**20
+    max_header_bytes: int = 2**20
+
+    def __post_init__(self) -> None:
+        if self.max_message_bytes < 1 or self.max_header_bytes < 1:
+            raise ValueError(f"limits must be >= 1 byte, got {self}")
+
+    @classmethod
+    def from_config(cls, transport: TransportConfig) -> Limits:
+        """The caps of a run's ``transport`` section."""
+        return cls(transport.max_message_bytes, transport.max_header_bytes)
+
+
+@dataclass(frozen=True)
+class TransitionSpec:
+    """What a receiver expects of transition batches.
+
+    Args:
+        obs_shape: shape of one observation (``(42,)``; Wahba ``(N, 6)``).
+        action_dim: size of one action.
+        ppo: whether batches carry ``log_prob`` and ``value`` (they must iff so).
+        quaternion_slot: ``(start, stop)``, ``stop - start == 4``: the slice of the
+            action holding a Bingham head's unit quaternion, whose norm must be 1
+            within :data:`QUATERNION_TOLERANCE`; None for heads without one.
+    """
+
+    obs_shape: tuple[int, ...]
+    action_dim: int
+    ppo: bool
+    quaternion_slot: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "obs_shape", tuple(int(s) for s in self.obs_shape))
+        if any(s < 1 for s in self.obs_shape):
+            raise ValueError(f"obs_shape must have sizes >= 1, got {self.obs_shape}")
+        if self.action_dim < 1:
+            raise ValueError(f"action_dim must be >= 1, got {self.action_dim}")
+        if self.quaternion_slot is not None:
+            start, stop = (int(i) for i in self.quaternion_slot)
+            if not (start >= 0 and stop - start == 4 and stop <= self.action_dim):
+                raise ValueError(
+                    f"quaternion_slot must be (start, start + 4) within action_dim "
+                    f"{self.action_dim}, got {self.quaternion_slot}"
+                )
+            object.__setattr__(self, "quaternion_slot", (start, stop))
+
+
+# ---- header models ------------------------------------------------------------------------
+class _Header(BaseModel):
+    # strict: a JSON string is never an int, a float never an int; inf/NaN literals rejected.
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+class _Array(_Header):
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    offset: int
+    nbytes: int
+
+
+class _TransitionsHeader(_Header):
+    run_id: str
+    actor_id: str
+    seq: int
+    policy_version: int
+    incarnation: int
+    arrays: tuple[_Array, ...]
+
+
+class _ManifestEntry(_Header):
+    name: str
+    shape: tuple[int, ...]
+    offset: int
+
+
+class _WeightsHeader(_Header):
+    run_id: str
+    version: int
+    incarnation: int
+    manifest: tuple[_ManifestEntry, ...]
+    arrays: tuple[_Array, ...]
+
+
+class _EpisodesHeader(_Header):
+    run_id: str
+    actor_id: str
+    kind: str
+    step: int
+    policy_version: int
+    incarnation: int
+    arrays: tuple[_Array, ...]
+
+
+class _MetricsHeader(_Header):
+    run_id: str
+    source: str
+    step: int
+    wall_time: float
+    values: dict[str, float | None]
+    arrays: tuple[_Array, ...]
+
+
+# ---- encoding ---------------------------------------------------------------------------
+def _align(n: int) -> int:
+    return -(-n // ALIGNMENT) * ALIGNMENT
+
+
+def _check_id(what: str, value: str) -> None:
+    if not isinstance(value, str) or _ID.match(value) is None:
+        raise WireError(Reason.BAD_ACTOR_ID, f"{what} {value!r} does not match {ACTOR_ID_PATTERN}")
+
+
+def _encode(kind: Kind, run_id: str, fields: dict[str, Any], arrays: Mapping[str, Any]) -> bytes:
+    """The frame of ``fields`` (JSON scalars) and ``arrays`` (numpy, in order)."""
+    _check_id("run id", run_id)
+    fields = {k: v for k, v in fields.items() if k != "schema_version"}
+    entries = []
+    blobs = []
+    end = 0
+    for name, a in arrays.items():
+        dtype = _DTYPE_NAMES.get(a.dtype)
+        if dtype is None:
+            raise ValueError(
+                f"array {name!r} has dtype {a.dtype}; the wire carries {list(_DTYPES)}"
+            )
+        a = np.ascontiguousarray(a, dtype=_DTYPES[dtype])
+        offset = _align(end)
+        blobs.append(_ZEROS[: offset - end])
+        blobs.append(a.reshape(-1).view(np.uint8).data)
+        entries.append(
+            {"name": name, "dtype": dtype, "shape": list(a.shape), "offset": offset,
+             "nbytes": a.nbytes}
+        )  # fmt: skip
+        end = offset + a.nbytes
+    header = json.dumps(
+        {"run_id": run_id, **fields, "arrays": entries}, separators=(",", ":"), allow_nan=False
+    ).encode()
+    prefix = _PREFIX.pack(MAGIC, SCHEMA_VERSION, kind, len(header))
+    start = _align(_PREFIX.size + len(header))
+    return b"".join([prefix, header, _ZEROS[: start - _PREFIX.size - len(header)], *blobs])
+
+
+def encode_transitions(batch: TransitionBatch, run_id: str) -> bytes:
+    """The frame of ``batch`` (``WireError`` ``bad_actor_id`` if an id is not a key segment)."""
+    _check_id("actor id", batch.actor_id)
+    return _encode(Kind.TRANSITIONS, run_id, batch.header(), batch.arrays())
+
+
+def encode_weights(weights: Weights, run_id: str) -> bytes:
+    """The frame of ``weights``: the manifest in the header, ``data`` the one array."""
+    return _encode(Kind.WEIGHTS, run_id, weights.header(), weights.arrays())
+
+
+def encode_episodes(report: EpisodeReport, run_id: str) -> bytes:
+    """The frame of an episode report."""
+    _check_id("actor id", report.actor_id)
+    return _encode(Kind.EPISODES, run_id, report.header(), report.arrays())
+
+
+def encode_metrics(report: MetricsReport, run_id: str) -> bytes:
+    """The frame of a metrics report: all in the header, NaN and inf as ``null``."""
+    _check_id("metrics source", report.source)
+    return _encode(Kind.METRICS, run_id, report.header(), {})
+
+
+# ---- decoding ---------------------------------------------------------------------------
+def _open(data: Any, kind: Kind, limits: Limits) -> tuple[memoryview, int, int]:
+    """``(bytes view, header length, array region start)`` once the prefix checks pass."""
+    view = memoryview(data)  # TypeError for objects without the buffer protocol
+    if view.ndim != 1 or view.itemsize != 1:
+        view = view.cast("B")
+    n = view.nbytes
+    if n > limits.max_message_bytes:
+        raise WireError(
+            Reason.TOO_LARGE, f"frame of {n} bytes over the cap of {limits.max_message_bytes}"
+        )
+    if n < _PREFIX.size:
+        raise WireError(Reason.TRUNCATED, f"frame of {n} bytes is shorter than its prefix")
+    magic, version, code, hlen = _PREFIX.unpack_from(view)
+    if magic != MAGIC:
+        raise WireError(Reason.BAD_MAGIC, f"frame starts with {bytes(magic)!r}, not {MAGIC!r}")
+    if version != SCHEMA_VERSION:
+        raise WireError(
+            Reason.BAD_VERSION, f"schema version {version}, this receiver reads {SCHEMA_VERSION}"
+        )
+    if code != kind:
+        got = Kind(code).name.lower() if code in Kind._value2member_map_ else f"unknown {code}"
+        raise WireError(Reason.BAD_KIND, f"frame holds {got}, expected {kind.name.lower()}")
+    if hlen > limits.max_header_bytes:
+        raise WireError(
+            Reason.HEADER_TOO_LARGE,
+            f"header of {hlen} bytes over the cap of {limits.max_header_bytes}",
+        )
+    if _PREFIX.size + hlen > n:
+        raise WireError(Reason.TRUNCATED, f"frame of {n} bytes ends inside its {hlen}-byte header")
+    return view, hlen, _align(_PREFIX.size + hlen)
+
+
+def _parse(model: type[_Header], view: memoryview, hlen: int) -> Any:
+    try:
+        return model.model_validate_json(view[_PREFIX.size : _PREFIX.size + hlen].tobytes())
+    except ValidationError as err:
+        e = err.errors(include_url=False)[0]
+        where = ".".join(str(p) for p in e["loc"])
+        if e["type"] == "missing":
+            raise WireError(Reason.MISSING_FIELD, f"header lacks {where!r}") from None
+        if e["type"] == "extra_forbidden":
+            raise WireError(Reason.UNEXPECTED_FIELD, f"header has unknown {where!r}") from None
+        raise WireError(Reason.BAD_HEADER, f"{where or 'header'}: {e['msg']}") from None
+
+
+def _check_common(header: Any, run_id: str) -> None:
+    if header.run_id != run_id:
+        raise WireError(Reason.WRONG_RUN, f"run {header.run_id!r}, this receiver is {run_id!r}")
+
+
+def _check_sender(what: str, got: str, key: str | None) -> None:
+    _check_id(what, got)
+    if key is not None and got != key:
+        raise WireError(Reason.BAD_ACTOR_ID, f"{what} {got!r} sent on the key of {key!r}")
+
+
+def _check_counter(name: str, value: int, minimum: int) -> None:
+    if value < minimum:
+        raise WireError(Reason.BAD_VALUE, f"{name} must be >= {minimum}, got {value}")
+
+
+def _entries(header: Any, names: Sequence[str]) -> dict[str, _Array]:
+    """The header's array entries by name: exactly ``names``, each once."""
+    out: dict[str, _Array] = {}
+    for e in header.arrays:
+        if e.name in out:
+            raise WireError(Reason.BAD_HEADER, f"array {e.name!r} is listed twice")
+        out[e.name] = e
+    if len(out) != len(names) or out.keys() != set(names):
+        missing = [n for n in names if n not in out]
+        if missing:
+            raise WireError(Reason.MISSING_FIELD, f"arrays {missing} are absent")
+        extra = [n for n in out if n not in names]
+        raise WireError(Reason.UNEXPECTED_FIELD, f"arrays {extra} do not belong here")
+    return out
+
+
+def _arrays(
+    view: memoryview,
+    hlen: int,
+    start: int,
+    header: Any,
+    expect: Mapping[str, tuple[str, tuple[int, ...]]],
+) -> dict[str, np.ndarray]:
+    """Check each array's dtype, shape, size and place, and the frame's end; then map them.
+
+    ``expect`` maps each name to its dtype name and shape; ``header.arrays``
+    has exactly these names (see :func:`_entries`).
+    """
+    end = 0
+    gaps = [(_PREFIX.size + hlen, start)]
+    for e in header.arrays:
+        dtype, shape = expect[e.name]
+        if e.dtype != dtype:
+            raise WireError(Reason.BAD_DTYPE, f"array {e.name!r} is {e.dtype}, must be {dtype}")
+        if e.shape != shape:
+            raise WireError(
+                Reason.BAD_SHAPE, f"array {e.name!r} has shape {e.shape}, expected {shape}"
+            )
+        need = math.prod(shape) * _DTYPES[dtype].itemsize
+        if e.nbytes != need:
+            raise WireError(
+                Reason.BAD_SIZE,
+                f"array {e.name!r} of shape {shape} {dtype} takes {need} bytes, the header "
+                f"says {e.nbytes}",
+            )
+        offset = _align(end)
+        if e.offset != offset:
+            raise WireError(
+                Reason.BAD_LAYOUT, f"array {e.name!r} at offset {e.offset}, must be at {offset}"
+            )
+        gaps.append((start + end, start + offset))
+        end = offset + need
+    n = view.nbytes
+    if start + end > n:
+        raise WireError(Reason.TRUNCATED, f"frame of {n} bytes, its arrays end at {start + end}")
+    if start + end < n:
+        raise WireError(Reason.TRAILING_BYTES, f"{n - start - end} bytes after the last array")
+    for a, b in gaps:
+        if b > a and view[a:b] != _ZEROS[: b - a]:
+            raise WireError(Reason.BAD_LAYOUT, f"non-zero padding in bytes [{a}, {b})")
+    out = {}
+    for e in header.arrays:
+        dtype, shape = expect[e.name]
+        a = np.frombuffer(view, _DTYPES[dtype], math.prod(shape), start + e.offset)
+        a.flags.writeable = False
+        out[e.name] = a.reshape(shape)
+    return out
+
+
+def _finite(name: str, a: np.ndarray) -> None:
+    if not np.isfinite(a).all():
+        raise WireError(Reason.NON_FINITE, f"array {name!r} holds NaN or inf")
+
+
+def _flags(name: str, a: np.ndarray) -> None:
+    # A bool byte other than 0 or 1 is truthy but compares unequal to True.
+    if a.size and a.view(np.uint8).max() > 1:
+        raise WireError(Reason.BAD_VALUE, f"array {name!r} holds bytes other than 0 and 1")
+
+
+def _successes(name: str, a: np.ndarray) -> None:
+    if not ((a == 0) | (a == 1) | np.isnan(a)).all():
+        raise WireError(Reason.BAD_VALUE, f"array {name!r} holds values other than 0, 1, NaN")
+
+
+def _lengths(name: str, a: np.ndarray) -> None:
+    if a.size and a.min() < 1:
+        raise WireError(Reason.BAD_VALUE, f"array {name!r} holds episode lengths below 1")
+
+
+def _build(cls: type, **fields: Any) -> Any:
+    """``cls(**fields)``; its own validation is a second line that the checks above pass."""
+    try:
+        return cls(**fields)
+    except ValueError as err:
+        raise WireError(Reason.BAD_VALUE, str(err)) from None
+
+
+_SAC_ARRAYS = ("obs", "next_obs", "action", "reward", "terminated", "truncated")
+_EPISODE_ARRAYS = ("episode_return", "episode_length", "episode_success")
+_SAC_NAMES = (*_SAC_ARRAYS, *_EPISODE_ARRAYS)
+_PPO_NAMES = (*_SAC_ARRAYS, "log_prob", "value", *_EPISODE_ARRAYS)
+
+
+def decode_transitions(
+    data: bytes | memoryview,
+    run_id: str,
+    spec: TransitionSpec,
+    limits: Limits = Limits(),
+    actor_id: str | None = None,
+) -> TransitionBatch:
+    """The batch in ``data``, checked against ``spec``; ``WireError`` naming the first problem.
+
+    ``actor_id`` is the last segment of the key it came on (None: not
+    checked); the header's must equal it. The arrays are read-only views of
+    ``data`` (keep ``data`` alive and unchanged while they are used).
+    """
+    view, hlen, start = _open(data, Kind.TRANSITIONS, limits)
+    h: _TransitionsHeader = _parse(_TransitionsHeader, view, hlen)
+    _check_common(h, run_id)
+    _check_sender("actor id", h.actor_id, actor_id)
+    _check_counter("seq", h.seq, 0)
+    _check_counter("policy_version", h.policy_version, -1)
+    _check_counter("incarnation", h.incarnation, 0)
+    entries = _entries(h, _PPO_NAMES if spec.ppo else _SAC_NAMES)
+    reward = entries["reward"].shape
+    if len(reward) != 2 or min(reward) < 1:
+        raise WireError(Reason.BAD_SHAPE, f"array 'reward' must be (T, E) >= 1, got {reward}")
+    k = entries["episode_return"].shape
+    if len(k) != 1:
+        raise WireError(Reason.BAD_SHAPE, f"array 'episode_return' must be (K,), got {k}")
+    obs = (*reward, *spec.obs_shape)
+    expect = {
+        "obs": ("float32", obs),
+        "next_obs": ("float32", obs),
+        "action": ("float32", (*reward, spec.action_dim)),
+        "reward": ("float32", reward),
+        "terminated": ("bool", reward),
+        "truncated": ("bool", reward),
+        "log_prob": ("float32", reward),
+        "value": ("float32", reward),
+        "episode_return": ("float64", k),
+        "episode_length": ("int64", k),
+        "episode_success": ("float32", k),
+    }
+    a = _arrays(view, hlen, start, h, expect)
+    for name in ("obs", "next_obs", "action", "reward", "episode_return"):
+        _finite(name, a[name])
+    if spec.ppo:
+        _finite("log_prob", a["log_prob"])
+        _finite("value", a["value"])
+    _flags("terminated", a["terminated"])
+    _flags("truncated", a["truncated"])
+    _lengths("episode_length", a["episode_length"])
+    _successes("episode_success", a["episode_success"])
+    if spec.quaternion_slot is not None:
+        q = a["action"][..., spec.quaternion_slot[0] : spec.quaternion_slot[1]]
+        norm2 = np.einsum("...i,...i->...", q, q)
+        if not ((norm2 >= _BOUNDS[0]) & (norm2 <= _BOUNDS[1])).all():
+            worst = float(np.abs(np.sqrt(norm2) - 1).max())
+            raise WireError(
+                Reason.NOT_UNIT_QUATERNION,
+                f"action[..., {spec.quaternion_slot[0]}:{spec.quaternion_slot[1]}] has "
+                f"|1 - |q|| up to {worst:.3g}, over {QUATERNION_TOLERANCE}",
+            )
+    return _build(
+        TransitionBatch,
+        actor_id=h.actor_id,
+        policy_version=h.policy_version,
+        seq=h.seq,
+        incarnation=h.incarnation,
+        log_prob=a.get("log_prob"),
+        value=a.get("value"),
+        **{name: a[name] for name in (*_SAC_ARRAYS, *_EPISODE_ARRAYS)},
+    )
+
+
+#: Largest size of one manifest dimension (and most dimensions) a decoder accepts.
+_MAX_DIM = 2**31 - 1
+_MAX_NDIM = 32
+
+
+def decode_weights(
+    data: bytes | memoryview,
+    run_id: str,
+    manifest: Sequence[TensorSpec] | None = None,
+    limits: Limits = Limits(),
+) -> Weights:
+    """The weights in ``data``; ``WireError`` naming the first problem.
+
+    ``manifest`` is the receiver's own layout (names, shapes, offsets, in
+    order); if given, the frame's must equal it exactly. ``data`` of the
+    result is a read-only view of ``data``.
+    """
+    view, hlen, start = _open(data, Kind.WEIGHTS, limits)
+    h: _WeightsHeader = _parse(_WeightsHeader, view, hlen)
+    _check_common(h, run_id)
+    _check_counter("version", h.version, 0)
+    _check_counter("incarnation", h.incarnation, 0)
+    shape = _entries(h, ("data",))["data"].shape
+    if len(shape) != 1:
+        raise WireError(Reason.BAD_SHAPE, f"array 'data' must be 1-D, got shape {shape}")
+    offset = 0
+    names: set[str] = set()
+    for m in h.manifest:
+        if m.name in names:
+            raise WireError(Reason.BAD_MANIFEST, f"manifest names {m.name!r} twice")
+        names.add(m.name)
+        if len(m.shape) > _MAX_NDIM or any(not 0 <= s <= _MAX_DIM for s in m.shape):
+            raise WireError(Reason.BAD_MANIFEST, f"manifest entry {m.name!r} has shape {m.shape}")
+        if m.offset != offset:
+            raise WireError(
+                Reason.BAD_MANIFEST,
+                f"manifest entry {m.name!r} at offset {m.offset}, expected {offset}",
+            )
+        offset += math.prod(m.shape)
+    if offset != shape[0]:
+        raise WireError(
+            Reason.BAD_MANIFEST, f"manifest covers {offset} floats, the data has {shape[0]}"
+        )
+    specs: tuple[TensorSpec, ...]
+    if manifest is not None:
+        specs = tuple(manifest)
+        if len(specs) != len(h.manifest):
+            raise WireError(
+                Reason.BAD_MANIFEST,
+                f"manifest has {len(h.manifest)} tensors, this receiver expects {len(specs)}",
+            )
+        for mine, theirs in zip(specs, h.manifest, strict=True):
+            expected = (mine.name, tuple(mine.shape), mine.offset)
+            got = (theirs.name, theirs.shape, theirs.offset)
+            if got != expected:
+                raise WireError(
+                    Reason.BAD_MANIFEST,
+                    f"manifest entry {got} where this receiver expects {expected}",
+                )
+    else:
+        specs = tuple(TensorSpec(m.name, m.shape, m.offset) for m in h.manifest)
+    a = _arrays(view, hlen, start, h, {"data": ("float32", shape)})
+    _finite("data", a["data"])
+    return _build(
+        Weights, version=h.version, incarnation=h.incarnation, manifest=specs, data=a["data"]
+    )
+
+
+def decode_episodes(
+    data: bytes | memoryview,
+    run_id: str,
+    limits: Limits = Limits(),
+    actor_id: str | None = None,
+) -> EpisodeReport:
+    """The episode report in ``data``; ``WireError`` naming the first problem.
+
+    ``actor_id`` as in :func:`decode_transitions`. Returns must be finite,
+    lengths >= 1, successes 0, 1 or NaN, angle errors NaN or in ``[0, pi]``.
+    """
+    view, hlen, start = _open(data, Kind.EPISODES, limits)
+    h: _EpisodesHeader = _parse(_EpisodesHeader, view, hlen)
+    _check_common(h, run_id)
+    _check_sender("actor id", h.actor_id, actor_id)
+    if h.kind not in ("train", "eval"):
+        raise WireError(Reason.BAD_VALUE, f"kind must be 'train' or 'eval', got {h.kind!r}")
+    _check_counter("step", h.step, 0)
+    _check_counter("policy_version", h.policy_version, -1)
+    _check_counter("incarnation", h.incarnation, 0)
+    k = _entries(h, _REPORT_NAMES)["returns"].shape
+    if len(k) != 1:
+        raise WireError(Reason.BAD_SHAPE, f"array 'returns' must be (K,), got {k}")
+    expect = {
+        "returns": ("float64", k),
+        "lengths": ("int64", k),
+        "successes": ("float32", k),
+        "angle_errors": ("float32", k),
+    }
+    a = _arrays(view, hlen, start, h, expect)
+    _finite("returns", a["returns"])
+    _lengths("lengths", a["lengths"])
+    _successes("successes", a["successes"])
+    angle = a["angle_errors"]
+    if not ((angle >= 0) & (angle <= _MAX_ANGLE) | np.isnan(angle)).all():
+        raise WireError(Reason.BAD_VALUE, "array 'angle_errors' holds values outside [0, pi]")
+    return _build(
+        EpisodeReport,
+        actor_id=h.actor_id,
+        kind=h.kind,
+        step=h.step,
+        policy_version=h.policy_version,
+        incarnation=h.incarnation,
+        **a,
+    )
+
+
+_REPORT_NAMES = ("returns", "lengths", "successes", "angle_errors")
+#: pi, plus float32 rounding (float32(pi) > pi).
+_MAX_ANGLE = math.pi + 1e-6
+
+
+def decode_metrics(
+    data: bytes | memoryview,
+    run_id: str,
+    limits: Limits = Limits(),
+    source: str | None = None,
+) -> MetricsReport:
+    """The metrics report in ``data`` (``null`` values become NaN); ``WireError`` if malformed.
+
+    ``source`` is the last segment of the key it came on (None: not checked).
+    """
+    view, hlen, start = _open(data, Kind.METRICS, limits)
+    h: _MetricsHeader = _parse(_MetricsHeader, view, hlen)
+    _check_common(h, run_id)
+    _check_sender("metrics source", h.source, source)
+    _check_counter("step", h.step, 0)
+    _entries(h, ())
+    _arrays(view, hlen, start, h, {})
+    if "" in h.values:
+        raise WireError(Reason.BAD_VALUE, "a metric has an empty name")
+    values = {k: math.nan if v is None else v for k, v in h.values.items()}
+    return _build(MetricsReport, source=h.source, step=h.step, wall_time=h.wall_time, values=values)
