@@ -103,9 +103,10 @@ class ActorService:
         )
         self.manifest = _manifest(self.actor)
         self.outbox = Outbox(transport, config.actor.outbox) if threaded_outbox else None
-        self.steps_per_batch = (
-            config.ppo.n_steps if config.algo == "ppo" else (config.actor.steps_per_batch)
-        )
+        if steps_per_batch is None:
+            ppo = config.algo == "ppo"
+            steps_per_batch = config.ppo.n_steps if ppo else config.actor.steps_per_batch
+        self.steps_per_batch = steps_per_batch
         self.seq = 0
         self.sent_version: tuple[int, int] | None = None  # PPO sync: last segment's version
         self.weights_rejected: dict[str, int] = {}

@@ -176,6 +176,23 @@ class _Ingest:
             self.queue.append(batch)
             self.cond.notify()
 
+    def counters(self) -> dict[str, Any]:
+        """The counts a checkpoint keeps, so they run on across a resume."""
+        with self.cond:
+            return {
+                "rejected": dict(self.rejected),
+                "dropped_queue": self.dropped_queue,
+                "lost_gaps": self.lost_gaps,
+                "batches_received": self.batches_received,
+            }
+
+    def load_counters(self, saved: Mapping[str, Any]) -> None:
+        with self.cond:
+            self.rejected = {str(k): int(v) for k, v in saved.get("rejected", {}).items()}
+            self.dropped_queue = int(saved.get("dropped_queue", 0))
+            self.lost_gaps = int(saved.get("lost_gaps", 0))
+            self.batches_received = int(saved.get("batches_received", 0))
+
     def take_all(self) -> list[TransitionBatch]:
         with self.cond:
             out = list(self.queue)
@@ -292,6 +309,7 @@ class LearnerService:
         self.last_eval = dict(meta["last_eval"])
         self.wall_s = float(meta["wall_s"])
         self.updates_skipped = int(meta.get("updates_skipped", 0))
+        self.ingest.load_counters(meta.get("ingest", {}))
         if self.metrics_path.exists():
             kept = [
                 line
@@ -321,6 +339,7 @@ class LearnerService:
             "last_eval": self.last_eval,
             "wall_s": self.elapsed(),
             "updates_skipped": self.updates_skipped,
+            "ingest": self.ingest.counters(),
         }
         try:
             path = save_checkpoint(self.run_dir, self.steps, state, meta)

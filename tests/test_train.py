@@ -16,8 +16,9 @@ NET = {
     "pointnet": {"conv_widths": [8, 16], "head_widths": [16], "features_dim": 16},
     "hidden": [16],
 }
-#: Fields of a metrics record that measure time, not the run.
-TIMING = ("wall_s", "steps_per_s")
+#: Fields of a metrics record that measure time, not the run, and the learner's
+#: incarnation (one more after each resume).
+TIMING = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "incarnation")
 #: The learning test: targets within MAX_ANGLE degrees of the identity, TEST_STEPS env steps.
 MAX_ANGLE = 60.0
 TEST_STEPS = 2500

@@ -51,6 +51,12 @@ class PPOConfig(BaseModel):
     adam_eps: float = Field(1e-5, gt=0, description="Adam epsilon (SB3's policies use 1e-5).")
     n_steps: int = Field(2048, ge=1, description="Steps per env per rollout.")
     batch_size: int = Field(64, ge=1, description="Minibatch size.")
+    max_policy_lag: int = Field(
+        0,
+        ge=0,
+        description="Distributed PPO: the oldest policy version, behind the current one, whose "
+        "data is still trained on (0: synchronous, older data is dropped and counted).",
+    )
     n_epochs: int = Field(10, ge=1, description="Passes over each rollout.")
     gamma: float = Field(0.99, ge=0, le=1, description="Discount factor.")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda.")

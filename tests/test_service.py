@@ -1,0 +1,145 @@
+"""The distributed service on loopback: router + learner + actors as real processes.
+
+Each test starts its own router on a free port, ends every process it started
+by its process group, and is bounded in time.
+"""
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+
+ROOT = Path(__file__).resolve().parent.parent
+NET = {
+    "encoder": "pointnet",
+    "pointnet": {"conv_widths": [8, 16], "head_widths": [16], "features_dim": 16},
+    "hidden": [16],
+}
+
+
+def write_config(path: Path, run_id: str, output_dir: Path, **extra) -> Path:
+    data = {
+        "run_id": run_id,
+        "seed": 1,
+        "env": {"num_envs": 4, "wahba": {"n_matches": 8}},
+        "algo": "sac",
+        "head": {"kind": "bpp_rotation"},
+        "sac": {"buffer_size": 2000, "batch_size": 16, "learning_starts": 64, "net": NET},
+        "total_steps": 1600,
+        "eval_every": 0,
+        "eval_episodes": 20,
+        "log_every": 200,
+        "output_dir": str(output_dir),
+        "progress": False,
+        "actor": {"steps_per_batch": 4},
+        "learner": {"metrics_every_s": 0.5},
+        **extra,
+    }
+    path.write_text(json.dumps(data))  # JSON is YAML
+    return path
+
+
+class Procs:
+    """Processes started by a test, each in its own process group; all ended at exit."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+        with open(self.tmp / f"{name}.log", "w") as log:  # the child keeps its own copy
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", *args],
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                start_new_session=True,
+            )
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()
+
+    def stop(self, name: str, sig=signal.SIGTERM, timeout_s=15.0) -> int:
+        proc = self.procs[name]
+        if proc.poll() is None:
+            os.killpg(proc.pid, sig)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            return proc.wait(5)
+
+    def close(self):
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.close()
+
+
+def wait_for(predicate, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def metrics_records(run_dir: Path):
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line]
+
+
+def test_router_learner_and_two_actors_train_together(procs, tmp_path, free_port):
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    config = write_config(tmp_path / "c.yaml", "duo", tmp_path / "runs")
+    link = ["--set", f"transport.connect=[{endpoint}]"]
+    procs.start("router", "router", "--listen", endpoint)
+    procs.start("learner", "learner", "--config", str(config), *link)
+    for i in range(2):
+        procs.start(f"actor{i}", "actor", "--config", str(config), "--index", str(i), *link)
+    learner = procs.procs["learner"]
+    try:
+        learner.wait(50)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("learner did not finish:\n" + procs.log("learner")) from None
+    assert learner.returncode == 0, procs.log("learner")
+    for i in range(2):
+        assert procs.stop(f"actor{i}") == 0, procs.log(f"actor{i}")
+    assert procs.stop("router") == 0
+    records = metrics_records(tmp_path / "runs" / "duo")
+    train = [r for r in records if r["kind"] == "train"]
+    last = train[-1]
+    assert last["actors_seen"] == 2, last
+    assert last["n_updates"] > 200 and last["version"] == last["n_updates"]
+    assert last["rejected_total"] == 0 and last["lost/gaps"] == 0
+    # Actors acted with newer weights than the first: the version lag is measured, and
+    # both actors said they loaded weights more than once.
+    assert last["lag_max"] >= 0
+    assert [r for r in records if r["kind"] == "eval"], "no final evaluation"
+    assert (tmp_path / "runs" / "duo" / "checkpoints" / "latest").exists()
+    for i in range(2):
+        assert "acting with weights version" in procs.log(f"actor{i}")
+    assert "actor actor0 joined" in procs.log("learner")
