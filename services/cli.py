@@ -80,12 +80,82 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- bpp launch -----------------------------------------------------------------
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _add_launch(commands: argparse._SubParsersAction) -> None:
+    from services.launch import DEFAULT_ROUTER
+
+    launch = commands.add_parser(
+        "launch",
+        help="run a router, a learner and N actors on this host, supervised",
+        description="Start a Zenoh router, a learner and N actors as local processes, relay "
+        "their logs, restart failed actors, and stop them all in order when the learner "
+        "finishes or on Ctrl-C. Exit status 1 if the learner or the router fails.",
+    )
+    _add_config_arguments(launch)
+    launch.add_argument(
+        "--actors", type=_positive_int, default=1, metavar="N", help="actor processes (default 1)"
+    )
+    launch.add_argument(
+        "--eval-actor", action="store_true", help="also run an evaluation actor (actor --eval)"
+    )
+    launch.add_argument(
+        "--router",
+        default=DEFAULT_ROUTER,
+        metavar="ENDPOINT",
+        help=f"the router's endpoint, tcp/HOST:PORT (default {DEFAULT_ROUTER})",
+    )
+    launch.add_argument(
+        "--resume", action="store_true", help="the learner continues from its latest checkpoint"
+    )
+
+
+def _run_launch(args: argparse.Namespace) -> int:
+    from services.launch import LaunchError, launch
+
+    config = _load(args)
+    try:
+        result = launch(
+            config,
+            args.config,
+            args.overrides,
+            actors=args.actors,
+            eval_actor=args.eval_actor,
+            router=args.router,
+            resume=args.resume,
+        )
+    except LaunchError as err:
+        print(f"bpp: error: {err}", file=sys.stderr)
+        return 2
+    if result.reason == "finished":
+        if result.final_eval is not None:
+            print(f"final eval (mode action): {_format_eval(result.final_eval)}")
+        else:
+            print("final eval: none recorded in metrics.jsonl")
+    elif result.reason == "stopped":
+        print(
+            f"stopped at step {result.steps} of {config.total_steps}; continue with "
+            "bpp launch ... --resume"
+        )
+    else:
+        print(f"{result.reason}; see the [launch] lines above")
+    print(f"run directory: {config.run_dir}")
+    return result.status
+
+
 #: name -> (declare arguments, run); the order is the order of ``bpp --help``.
 COMMANDS: dict[
     str,
     tuple[Callable[[argparse._SubParsersAction], None], Callable[[argparse.Namespace], int]],
 ] = {
     "train": (_add_train, _run_train),
+    "launch": (_add_launch, _run_launch),
 }
 
 
