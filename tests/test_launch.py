@@ -292,7 +292,8 @@ def test_learner_exit_0_ends_the_run_in_order_and_lines_are_prefixed(fakes: Fake
         assert f"[{role}] {role} warns on stderr" in log
     assert "[launch] learner finished; stopping the actors and the router" in log
     # started router, learner, actors; then SIGTERM to the actors, then the router
-    assert [w[1] for w in fakes.of("start")] == ["router", "learner", "actor0", "actor1"]
+    started = [line.split()[2] for line in log if line.startswith("[launch] started ")]
+    assert started == ["router", "learner", "actor0", "actor1"]
     assert [w[1] for w in fakes.of("term")][-1] == "router"
     assert sorted(w[1] for w in fakes.of("term")) == ["actor0", "actor1", "router"]
     assert not any(_alive(pid) for pid in fakes.pids())
