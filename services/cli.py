@@ -111,8 +111,12 @@ def _add_launch(commands: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help=f"the router's endpoint, tcp/HOST:PORT (default {DEFAULT_ROUTER})",
     )
-    launch.add_argument(
+    mode = launch.add_mutually_exclusive_group()
+    mode.add_argument(
         "--resume", action="store_true", help="the learner continues from its latest checkpoint"
+    )
+    mode.add_argument(
+        "--overwrite", action="store_true", help="the learner deletes an existing run first"
     )
 
 
@@ -129,6 +133,7 @@ def _run_launch(args: argparse.Namespace) -> int:
             eval_actor=args.eval_actor,
             router=args.router,
             resume=args.resume,
+            overwrite=args.overwrite,
         )
     except LaunchError as err:
         print(f"bpp: error: {err}", file=sys.stderr)

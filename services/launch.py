@@ -571,18 +571,21 @@ def build_specs(
     eval_actor: bool = False,
     router: str = DEFAULT_ROUTER,
     resume: bool = False,
+    overwrite: bool = False,
     python: str = sys.executable,
 ) -> tuple[ChildSpec, ChildSpec, list[ChildSpec]]:
     """The router, learner and actor commands of a launch (``python -m services.cli ...``).
 
     Learner and actors get ``--config config_path``, the user's ``overrides``,
     then ``progress=false`` (the launcher draws the bar) and a client
-    transport to ``router``; ``--resume`` goes to the learner only. Actors
+    transport to ``router``; ``--resume`` and ``--overwrite`` go to the learner only. Actors
     have indices ``0..actors-1``; with ``eval_actor`` one more, ``--eval``,
     at index ``actors``, with role ``eval``.
     """
     if actors < 1:
         raise LaunchError(f"--actors must be at least 1, got {actors}")
+    if resume and overwrite:
+        raise LaunchError("--resume and --overwrite exclude each other")
     parse_endpoint(router)
     cli = (python, "-m", "services.cli")
     sets: list[str] = []
@@ -595,9 +598,8 @@ def build_specs(
         sets += ["--set", item]
     common = ("--config", config_path, *sets)
     router_spec = ChildSpec("router", (*cli, "router", "--listen", router))
-    learner_spec = ChildSpec(
-        "learner", (*cli, "learner", *common, *(("--resume",) if resume else ()))
-    )
+    mode = ("--resume",) if resume else ("--overwrite",) if overwrite else ()
+    learner_spec = ChildSpec("learner", (*cli, "learner", *common, *mode))
     actor_specs = [
         ChildSpec(f"actor{i}", (*cli, "actor", *common, "--index", str(i))) for i in range(actors)
     ]
@@ -617,6 +619,7 @@ def launch(
     eval_actor: bool = False,
     router: str = DEFAULT_ROUTER,
     resume: bool = False,
+    overwrite: bool = False,
 ) -> LaunchResult:
     """Run ``config`` as a router, a learner and ``actors`` actors; see :class:`Launcher`.
 
@@ -626,7 +629,13 @@ def launch(
     (``run_dir / "metrics.jsonl"``), ``total_steps`` and ``progress``.
     """
     router_spec, learner_spec, actor_specs = build_specs(
-        config_path, overrides, actors=actors, eval_actor=eval_actor, router=router, resume=resume
+        config_path,
+        overrides,
+        actors=actors,
+        eval_actor=eval_actor,
+        router=router,
+        resume=resume,
+        overwrite=overwrite,
     )
     launcher = Launcher(
         router_spec,

@@ -259,8 +259,10 @@ def test_build_specs_passes_config_transport_and_roles():
     assert actors[1].argv == (*common, "actor", "--config", "c.yaml", *sets, "--index", "1")
     assert actors[2].argv[-3:] == ("--index", "2", "--eval")
     assert all("--resume" not in a.argv for a in actors)
-    _, _, plain = build_specs("c.yaml", [], actors=1)
+    _, learner, plain = build_specs("c.yaml", [], actors=1, overwrite=True)
+    assert learner.argv[-1] == "--overwrite"
     assert [a.role for a in plain] == ["actor0"]
+    assert all("--overwrite" not in a.argv for a in plain)
     with pytest.raises(LaunchError, match="--actors"):
         build_specs("c.yaml", [], actors=0)
 
