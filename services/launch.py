@@ -445,10 +445,8 @@ class Launcher:
             smoothing=0.05,
         )
         try:
-            while not self._stop.is_set():
-                if not self._router.running():
-                    self._report_router_exit()
-                    return "router failed"
+            while True:
+                # the learner first: one that finished just before a signal has finished
                 assert self._learner.proc is not None
                 status = self._learner.proc.poll()
                 if status == 0:
@@ -457,6 +455,12 @@ class Launcher:
                 if status is not None:
                     self.log(f"learner exited with status {status}; shutting down")
                     return "learner failed"
+                if self._stop.is_set():
+                    self.log("stop requested; shutting down")
+                    return "stopped"
+                if not self._router.running():
+                    self._report_router_exit()
+                    return "router failed"
                 now = time.monotonic()
                 for actor in self._actors:
                     self._supervise_actor(actor, now)
@@ -464,8 +468,6 @@ class Launcher:
                 if tail is not None:
                     self._update_bar(bar, tail.read())
                 self._stop.wait(POLL_S)
-            self.log("stop requested; shutting down")
-            return "stopped"
         finally:
             bar.close()
 
