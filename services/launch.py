@@ -16,7 +16,7 @@
   actor; an actor that exits 0 on its own stays down;
 - shows a progress bar driven by the learner's ``metrics.jsonl``;
 - stops when the learner exits 0 (it has consumed ``total_steps``), when the
-  learner or the router fails, or on SIGINT/SIGTERM, always in the same
+  learner or the router fails, or on SIGINT/SIGTERM/SIGHUP, always in the same
   order: the actors (SIGTERM, then SIGKILL of their process groups after
   ``actor_grace_s``), the learner (SIGTERM, it checkpoints; SIGKILL after
   ``learner_grace_s``), the router (``router_grace_s``). A second Ctrl-C
@@ -94,10 +94,11 @@ class ChildSpec:
 class LaunchResult:
     """How a launch ended.
 
-    ``reason`` is ``"finished"`` (the learner exited 0), ``"stopped"`` (SIGINT
-    or SIGTERM), ``"learner failed"`` or ``"router failed"``. ``steps`` is the
-    largest ``step`` in ``metrics.jsonl`` (0 without one); ``final_eval`` the
-    fields of its last ``eval`` record (``None`` for NaN), or ``None``.
+    ``reason`` is ``"finished"`` (the learner exited 0), ``"stopped"``
+    (SIGINT, SIGTERM, SIGHUP or :meth:`Launcher.stop`), ``"learner failed"``
+    or ``"router failed"``. ``steps`` is the largest ``step`` in
+    ``metrics.jsonl`` (0 without one); ``final_eval`` the numeric fields of
+    its last ``eval`` record (NaN where it has null), or ``None``.
     """
 
     status: int
@@ -172,11 +173,13 @@ class MetricsTail:
 
     A missing file reads as no records; a trailing line without its newline
     waits for the next read; a file that shrank (a resumed learner cuts it
-    back to its checkpoint) is read again from the start.
+    back to its checkpoint, ``--overwrite`` starts it over) is read again from
+    the start, and ``truncations`` counts those restarts.
     """
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self.truncations = 0
         self._offset = 0
         self._partial = b""
 
@@ -187,6 +190,7 @@ class MetricsTail:
             return []
         if size < self._offset:
             self._offset, self._partial = 0, b""
+            self.truncations += 1
         if size == self._offset:
             return []
         with self.path.open("rb") as f:
@@ -278,7 +282,7 @@ class _Output:
             try:
                 tqdm.write(text, file=self.out)
                 self.out.flush()
-            except (BrokenPipeError, ValueError):
+            except (OSError, ValueError):  # a closed pipe or terminal: keep supervising
                 self.broken = True
 
 
@@ -292,8 +296,8 @@ class Launcher:
     bar (shown when ``progress``); the bar goes to stderr, lines to ``out``.
     Graces are seconds between SIGTERM and SIGKILL. :meth:`run` blocks until
     the launch ends and returns its :class:`LaunchResult`; :meth:`stop` ends
-    it from another thread (SIGINT and SIGTERM do when :meth:`run` runs in
-    the main thread).
+    it from another thread (SIGINT, SIGTERM and SIGHUP do when :meth:`run`
+    runs in the main thread).
     """
 
     def __init__(
@@ -378,7 +382,8 @@ class Launcher:
         def handler(signum: int, _frame: Any) -> None:
             self.stop()
 
-        previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        previous = {sig: signal.signal(sig, handler) for sig in signals}
 
         def restore() -> None:
             for sig, old in previous.items():
@@ -436,8 +441,10 @@ class Launcher:
             self._start(actor)
 
         tail = MetricsTail(self.metrics_path) if self.metrics_path is not None else None
+        earlier = tail.read() if tail is not None else []  # a resumed run's
         bar = tqdm(
             total=self.total_steps,
+            initial=max((_step(r) for r in earlier), default=0),
             unit="step",
             disable=not self.progress or tail is None,
             dynamic_ncols=True,
@@ -466,7 +473,7 @@ class Launcher:
                     self._supervise_actor(actor, now)
                 self._check_any_actor()
                 if tail is not None:
-                    self._update_bar(bar, tail.read())
+                    self._update_bar(bar, tail)
                 self._stop.wait(POLL_S)
         finally:
             bar.close()
@@ -512,8 +519,12 @@ class Launcher:
             self._said_no_actors = True
             self.log("no actor is left running; the learner waits for data (Ctrl-C stops)")
 
-    def _update_bar(self, bar: tqdm, records: list[dict[str, Any]]) -> None:
+    def _update_bar(self, bar: tqdm, tail: MetricsTail) -> None:
         """Steps from the newest records; ``ret``/``eval`` as ``bpp train`` shows them."""
+        truncations = tail.truncations
+        records = tail.read()
+        if tail.truncations != truncations:
+            bar.reset(total=self.total_steps)
         if not records:
             return
         step = max(_step(r) for r in records)

@@ -224,8 +224,10 @@ def test_metrics_tail_reads_appended_records(tmp_path: Path):
         f.write('al", "step": 2}\n')
     assert tail.read() == [{"kind": "eval", "step": 2}]
     assert tail.read() == []
+    assert tail.truncations == 0
     path.write_text('{"kind": "train", "step": 0}\n')  # cut back (a resumed learner)
     assert tail.read() == [{"kind": "train", "step": 0}]
+    assert tail.truncations == 1
 
 
 def test_build_specs_passes_config_transport_and_roles():
@@ -432,7 +434,9 @@ sys.exit(launcher.run().status)
 """
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize(
+    "sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP], ids=["SIGTERM", "SIGINT", "SIGHUP"]
+)
 def test_signal_to_the_launcher_shuts_down_in_order(fakes: Fakes, tmp_path: Path, sig):
     script = tmp_path / "launcher.py"
     script.write_text(LAUNCHER)
