@@ -19,8 +19,9 @@
   learner or the router fails, or on SIGINT/SIGTERM/SIGHUP, always in the same
   order: the actors (SIGTERM, then SIGKILL of their process groups after
   ``actor_grace_s``), the learner (SIGTERM, it checkpoints; SIGKILL after
-  ``learner_grace_s``), the router (``router_grace_s``). A second Ctrl-C
-  skips the remaining graces.
+  ``learner_grace_s``), the router (``router_grace_s``); with the default
+  graces (3, 8 and 2.5 s) all within 15 s. A second Ctrl-C skips the
+  remaining graces.
 
 Exit status (:attr:`LaunchResult.status`): 0 when the learner finished or the
 launcher was stopped by a signal, 1 when the learner or the router failed.
@@ -316,7 +317,7 @@ class Launcher:
         env: Mapping[str, str] | None = None,
         actor_grace_s: float = 3.0,
         learner_grace_s: float = 8.0,
-        router_grace_s: float = 2.0,
+        router_grace_s: float = 2.5,
         router_ready_s: float = ROUTER_READY_TIMEOUT_S,
     ) -> None:
         roles = [router.role, learner.role, *(a.role for a in actors)]

@@ -43,6 +43,8 @@ FAKE = r"""
 import json, os, signal, socket, subprocess, sys, time
 
 role, events, mode, args = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
+stubborn = mode.startswith("stubborn-")  # ignores SIGTERM
+mode = mode.removeprefix("stubborn-")
 
 
 def event(*words):
@@ -63,7 +65,7 @@ def on_term(signum, frame):
     sys.exit(0)
 
 
-signal.signal(signal.SIGTERM, signal.SIG_IGN if mode == "ignore-term" else on_term)
+signal.signal(signal.SIGTERM, signal.SIG_IGN if stubborn else on_term)
 event("start", role, os.getpid(), time.monotonic())
 print(f"{role} says hello")
 print(f"{role} warns on stderr", file=sys.stderr)
@@ -391,7 +393,7 @@ def test_a_second_stop_skips_the_grace(fakes: Fakes):
     launcher = _launcher(
         fakes,
         fakes.spec("learner", "learner-wait"),
-        [fakes.spec("actor0", "ignore-term")],
+        [fakes.spec("actor0", "stubborn-wait")],
         actor_grace_s=20.0,
         out=io.StringIO(),
     )
@@ -411,6 +413,35 @@ def test_a_second_stop_skips_the_grace(fakes: Fakes):
     assert not any(_alive(pid) for pid in fakes.pids())
 
 
+def test_shutdown_of_children_that_ignore_sigterm_takes_under_15_s(fakes: Fakes):
+    out = io.StringIO()
+    launcher = Launcher(
+        fakes.spec("router", "stubborn-router", fakes.port),
+        fakes.spec("learner", "stubborn-wait"),
+        [fakes.spec("actor0", "stubborn-wait"), fakes.spec("actor1", "stubborn-wait")],
+        router_endpoint=fakes.endpoint,
+        max_restarts=0,
+        restart_delay_s=0.0,
+        out=out,
+    )
+    thread = threading.Thread(target=lambda: _run_bounded(launcher), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while len(fakes.of("start")) < 4 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    start = time.monotonic()
+    launcher.stop()
+    thread.join(25)
+    elapsed = time.monotonic() - start
+    assert not thread.is_alive()
+    # each waited its whole grace (3 + 8 + 2.5 s) and was killed
+    assert 13.5 <= elapsed < 15
+    log = out.getvalue()
+    for role, grace in (("actor0", 3), ("actor1", 3), ("learner", 8), ("router", 2.5)):
+        assert f"[launch] {role} did not stop within {grace:.1f} s; killed" in log
+    assert not any(_alive(pid) for pid in fakes.pids())
+
+
 LAUNCHER = r"""
 import sys
 from services.launch import ChildSpec, Launcher
@@ -425,7 +456,7 @@ def spec(role, mode, *args):
 launcher = Launcher(
     spec("router", "router", port),
     spec("learner", "learner-wait"),
-    [spec("actor0", "wait"), spec("actor1", "ignore-term")],
+    [spec("actor0", "wait"), spec("actor1", "stubborn-wait")],
     router_endpoint=f"tcp/127.0.0.1:{port}",
     max_restarts=0,
     restart_delay_s=0.0,
