@@ -373,7 +373,8 @@ class Launcher:
         assert proc.stdout is not None
         with proc.stdout:
             for line in proc.stdout:
-                self._output.line(f"[{child.role}] {line.rstrip(chr(10))}")
+                text = line.rstrip("\n")
+                self._output.line(f"[{child.role}] {text}")
 
     # ---- signals ----------------------------------------------------------------
     def _install_signal_handlers(self) -> Callable[[], None]:
