@@ -13,6 +13,8 @@ arguments and ``_run_<name>`` runs it and returns the exit status.
 from __future__ import annotations
 
 import argparse
+import gc
+import logging
 import math
 import os
 import sys
@@ -224,6 +226,7 @@ def _run_actor(args: argparse.Namespace) -> int:
                 eval_group.close()
     finally:
         transport.close()
+    logging.getLogger("services").info("actor%d: closed", index)
     return 0
 
 
@@ -333,6 +336,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"bpp: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        # Everything is closed by now. The interpreter's last garbage collection
+        # walks the ~300k objects torch's imports make, seconds on a busy machine,
+        # which is too slow for a service told to stop; frozen objects are skipped.
+        gc.freeze()
 
 
 if __name__ == "__main__":

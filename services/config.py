@@ -161,8 +161,8 @@ class LearnerConfig(BaseModel):
     max_backlog: int = Field(
         1_000,
         ge=1,
-        description="SAC: gradient steps the learner may owe before it skips (and counts) the "
-        "excess; bounds the catch-up after a burst of data.",
+        description="SAC: gradient steps the learner may owe before it stops taking data (the "
+        "ingest queue then drops its oldest batches, counted); bounds any catch-up.",
     )
 
 

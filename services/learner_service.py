@@ -19,10 +19,12 @@ Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
 **SAC's rate limiter** (as Reverb's): the gradient steps due are
 :attr:`bpp.algos.SAC.updates_due`, the schedule of ``sac.replay_ratio`` or
 ``train_freq``/``gradient_steps`` applied to the transitions received from
-all actors; the learner waits for data when it is ahead. When it falls
-behind by more than ``learner.max_backlog`` steps the excess is skipped and
-counted (``updates_skipped``), so the achieved ratio (``replay_ratio``
-metric) is reported rather than hidden.
+all actors. The learner waits for data when it is ahead, and takes no more
+data while it owes more than ``learner.max_backlog`` steps: then the ingest
+queue fills and drops its oldest batches (``dropped/queue``), so the replay
+ratio holds and the data the learner could not use is counted. The ratio
+achieved is reported (``replay_ratio``), as are env steps consumed per
+second.
 
 **PPO** trains whenever a rollout is full. With ``ppo.max_policy_lag = 0``
 (synchronous) data from older versions is dropped and counted
@@ -193,11 +195,9 @@ class _Ingest:
             self.lost_gaps = int(saved.get("lost_gaps", 0))
             self.batches_received = int(saved.get("batches_received", 0))
 
-    def take_all(self) -> list[TransitionBatch]:
+    def pop(self) -> TransitionBatch | None:
         with self.cond:
-            out = list(self.queue)
-            self.queue.clear()
-            return out
+            return self.queue.popleft() if self.queue else None
 
     def wait(self, timeout_s: float) -> None:
         with self.cond:
@@ -250,7 +250,6 @@ class LearnerService:
         self.last_eval: dict[str, float] = {}
         self.extra_state: dict[str, Any] = {}
         self.wall_s = 0.0  # wall time of earlier incarnations
-        self.updates_skipped = 0
         self.actors_alive: set[str] = set()
         self.actors_seen: set[str] = set()
         self._lags: list[int] = []
@@ -308,7 +307,6 @@ class LearnerService:
         self.incarnation = int(meta.get("incarnation", 0)) + 1
         self.last_eval = dict(meta["last_eval"])
         self.wall_s = float(meta["wall_s"])
-        self.updates_skipped = int(meta.get("updates_skipped", 0))
         self.ingest.load_counters(meta.get("ingest", {}))
         if self.metrics_path.exists():
             kept = [
@@ -338,7 +336,6 @@ class LearnerService:
             "incarnation": self.incarnation,
             "last_eval": self.last_eval,
             "wall_s": self.elapsed(),
-            "updates_skipped": self.updates_skipped,
             "ingest": self.ingest.counters(),
         }
         try:
@@ -398,11 +395,30 @@ class LearnerService:
     def elapsed(self) -> float:
         return self.wall_s + time.monotonic() - self._start
 
+    def owed_updates(self) -> int:
+        """SAC: gradient steps the schedule asks for and the learner has not taken yet."""
+        algo = self.learner.algo
+        return max(algo.updates_due, 0) if self.config.algo == "sac" else 0
+
     def drain(self) -> int:
-        """Move every queued batch into the learner; returns the transitions taken."""
+        """Move queued batches into the learner, one at a time, while it may take them;
+        returns the transitions taken.
+
+        It stops at ``total_steps``, while SAC owes more than ``learner.max_backlog``
+        updates (the rate limiter: the learner trains before it takes more, and
+        the queue, not the replay ratio, gives way), and when PPO's rollout is full.
+        """
         taken = 0
         version = self.learner.version
-        for batch in self.ingest.take_all():
+        algo = self.learner.algo
+        while not self.done:
+            if self.config.algo == "sac" and self.owed_updates() > self.config.learner.max_backlog:
+                break
+            if self.config.algo == "ppo" and algo.ready:
+                break
+            batch = self.ingest.pop()
+            if batch is None:
+                break
             self.learner.ingest(batch)
             taken += batch.size
             self.actors_seen.add(batch.actor_id)
@@ -415,12 +431,8 @@ class LearnerService:
         algo = self.learner.algo
         before = algo.n_updates
         if self.config.algo == "sac":
-            due = algo.updates_due - self.updates_skipped
-            backlog = self.config.learner.max_backlog
-            if due > backlog:
-                self.updates_skipped += due - backlog
-                due = backlog
-            if due <= 0:
+            due = self.owed_updates()
+            if due == 0:
                 return 0
             self.learner.train_step(max_updates=min(due, max_updates))
         else:
@@ -453,7 +465,6 @@ class LearnerService:
         out["rejected_total"] = float(sum(rejected.values()))
         out.update({f"rejected/{k}": float(v) for k, v in sorted(rejected.items())})
         out["incarnation"] = float(self.incarnation)
-        out["updates_skipped"] = float(self.updates_skipped)
         out["env_steps_per_s"] = consumed / elapsed
         out["updates_per_s"] = (self.learner.algo.n_updates - self._start_updates) / elapsed
         if self.config.algo == "sac":
@@ -552,12 +563,13 @@ class LearnerService:
             "learner of run %s (incarnation %d) waiting for actors", self.config.run_id,
             self.incarnation,
         )  # fmt: skip
-        while not stop.is_set() and not self.done:
+        # At total_steps the learner stops taking data, then trains what it still owes.
+        while not stop.is_set() and not (self.done and self.owed_updates() == 0):
             before = self.steps
             updates = self.step(before)
             if updates == 0 and self.steps == before:
                 self.ingest.wait(0.02)
-        if self.done:
+        if self.done and self.owed_updates() == 0:
             return self.finish()
         self.checkpoint()
         return None
