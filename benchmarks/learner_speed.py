@@ -1,29 +1,35 @@
 """Learner throughput, ours against Stable-Baselines3, on the same network, batch and threads.
 
-- SAC: gradient steps per second (batch 256, 256x256 ReLU actor and twin
+- ``sac``: gradient steps per second (batch 256, 256x256 ReLU actor and twin
   critics, squashed Gaussian head), on a replay buffer of Pendulum-shaped
   random transitions (obs 3, action 1). Beside them, the rate of an update
-  that did nothing but its 15 products of 256x256 matrices: the bound for
-  any implementation of the same maths. And the rate of our update with
-  the actor's sampling, head and backward cut to their 4 products
-  (:class:`ProductsOnlyActor`): what any work on the actor side could reach.
-- PPO: samples per second through ``train()`` (10 epochs over a 2048-sample
-  rollout, minibatch 64, diagonal Gaussian with a state-independent log-std),
-  for SB3's default 64x64 tanh network and for 256x256.
-- Head cost: our SAC update with the GPP rotation head (squashed 4-D
+  that did nothing but its :data:`SAC_GEMMS` products of 256x256 matrices:
+  a bound for this maths on this machine.
+- ``ppo``: samples per second through ``train()`` (10 epochs over a
+  2048-sample rollout, minibatch 64, diagonal Gaussian with a
+  state-independent log-std), for SB3's default 64x64 tanh network and for 256x256.
+- ``heads``: our SAC update with the GPP rotation head (squashed 4-D
   Gaussian, 8 params) beside the BPP head (Bingham, 19 params), same network.
+- ``ppo-bpp``: our PPO's time per minibatch with the BPP rotation head, at
+  ``ent_coef = 0`` (the entropy stays out of the loss) and at
+  ``ent_coef = 0.01`` (the entropy's backward runs, as it did at every
+  ``ent_coef`` before it was skipped at 0).
+- ``pointnet``: forward+backward of the PointNet encoder presets at batch
+  256, 100 points per cloud.
 
-Trials alternate between the two implementations so that both see the same
-machine load (for SAC, each trial in a fresh process); the printed rates are
+Trials alternate between the candidates so that all see the same machine
+load (for SAC, each trial in a fresh process); the printed rates are
 medians over trials.
 
-Run: ``.venv/bin/python benchmarks/learner_speed.py [--trials 5] [--threads 1] [--sac-warmup 20]``;
-``--sac-warmup 1000`` times the steady state of a long run (see ``bpp.algos.optim``).
+Run: ``.venv/bin/python benchmarks/learner_speed.py [--only sac,heads] [--trials 5] [--threads 1]
+[--sac-warmup 20]``; ``--sac-warmup 1000`` times the steady state of a long run (see
+``bpp.algos.optim``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import subprocess
 import sys
@@ -66,69 +72,23 @@ def sb3_quiet(model) -> None:
 
 
 #: Products of 256x256 by 256x256 matrices in one SAC update at hidden 256,
-#: batch 256, two critics: 6 critic forwards (online at (s, a) and (s, a~),
-#: target at (s', a'), per critic), 4 for the critic loss's backward (dW, dX
-#: of the middle layer, per critic), 1 for the actor loss's backward through
-#: the critics (dX only, and each row only through the critic that is its
-#: minimum: 256 rows in all), 2 actor forwards (s and s') and 2 for the
-#: actor's backward. The rest of the layers are 3 or 1 wide.
-SAC_GEMMS = 15
+#: batch 256, two critics: 2 actor forwards (s and s'), 6 critic forwards
+#: (online at (s, a) and (s, a~), target at (s', a'), per critic), 4 for the
+#: critic loss's backward (dW, dX of the middle layer, per critic), 2 for the
+#: actor loss's backward through the frozen critics (dX only, per critic) and
+#: 2 for the actor's own backward. The other layers are 3 or 1 wide. (SB3's
+#: update also takes the critics' dW in the actor loss's backward: 18.)
+SAC_GEMMS = 16
 
-SAC_TRIALS = ("ours", "sb3", "gemms", "products-only-actor")
-
-
-class _ProductsOnlySample(torch.autograd.Function):
-    """The actor's sample cut to its 256^3 products (see :class:`ProductsOnlyActor`)."""
-
-    @staticmethod
-    def forward(ctx, obs, actor, *params):  # type: ignore[override]
-        torch.mm(actor.hidden, actor.weight)
-        ctx.actor = actor
-        return torch.tanh(obs[:, :1]), obs[:, 1].clone()
-
-    @staticmethod
-    def backward(ctx, grad_action, grad_log_prob):  # type: ignore[override]
-        actor = ctx.actor
-        torch.mm(actor.hidden, actor.weight.t())
-        torch.mm(actor.hidden.t(), actor.hidden)
-        return (None, None, *actor.zero_grads)
-
-
-class ProductsOnlyActor:
-    """A stand-in for ``SACPolicy.distribution`` that does only the actor's products.
-
-    The forward does the one 256^3 product of a real actor's forward (its
-    middle layer), the backward the two of its backward (dX and dW of that
-    layer), then gives zero gradients to the real actor's parameters, so
-    that their Adam step still runs. The action is ``tanh`` of the first
-    observation coordinate and ``log_prob`` the second, one cheap op each;
-    the critics, temperature and target see the same shapes as in a real
-    update. The update's rate with it bounds what any work on the actor and
-    its head could gain.
-    """
-
-    def __init__(self, params: list[torch.Tensor]) -> None:
-        self.params = params
-        self.zero_grads = [torch.zeros_like(p) for p in params]
-        self.hidden, self.weight = torch.randn(256, 256).relu(), torch.randn(256, 256)
-
-    def distribution(self, obs: torch.Tensor) -> ProductsOnlyActor:
-        """SAC calls ``rsample_with_log_prob`` on the result right away."""
-        self.obs = obs
-        return self
-
-    def rsample_with_log_prob(self) -> tuple[torch.Tensor, torch.Tensor]:
-        # Under no_grad (the target's sample) apply runs the forward alone.
-        return _ProductsOnlySample.apply(self.obs, self, *self.params)
+SAC_TRIALS = ("ours", "sb3", "gemms")
+BENCHMARKS = ("sac", "ppo", "heads", "ppo-bpp", "pointnet")
 
 
 def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
     """Updates/s of one implementation, built, warmed up (``warmup`` updates) and timed here.
 
-    ``which`` is ``"ours"``, ``"sb3"``, ``"gemms"`` (an update that did
-    nothing but its :data:`SAC_GEMMS` products) or ``"products-only-actor"``
-    (ours, with the actor's forwards, head and backward cut to their 4
-    products by :class:`ProductsOnlyActor`).
+    ``which`` is ``"ours"``, ``"sb3"`` or ``"gemms"`` (an update that did
+    nothing but its :data:`SAC_GEMMS` products).
     """
     torch.manual_seed(0)
     if which == "gemms":
@@ -141,12 +101,10 @@ def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
         torch.mm(a, b)
         return steps / timed(gemms_only)
     data = random_transitions(np.random.default_rng(0), N_DATA)
-    if which in ("ours", "products-only-actor"):
+    if which == "ours":
         # Same actions in env units (Pendulum's box is [-2, 2]).
         ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
         ours.add({**data, "action": 2.0 * data["action"]})
-        if which == "products-only-actor":
-            ours.policy.distribution = ProductsOnlyActor(ours.actor_params).distribution
         ours.train(warmup)
         return steps / timed(lambda: ours.train(steps))
     if which != "sb3":
@@ -267,8 +225,72 @@ def bench_heads(steps: int, trials: int) -> tuple[float, float]:
     return statistics.median(rates[0]), statistics.median(rates[1])
 
 
+def bench_ppo_bpp(trials: int) -> tuple[float, float]:
+    """Our PPO's ms per minibatch (64) with the BPP rotation head: ``ent_coef`` 0 and 0.01.
+
+    Obs 8, SB3's 64x64 tanh network, a 2048-sample rollout of unit quaternions
+    sampled by the policy itself, 10 epochs per ``train()``.
+    """
+    from bpp.distributions.pose import BinghamRotationHead
+
+    rng = np.random.default_rng(0)
+    n = PPOConfig().n_steps
+    obs = rng.normal(size=(n, 1, 8)).astype(np.float32)
+    learners = []
+    for ent_coef in (0.0, 0.01):
+        torch.manual_seed(0)
+        ppo = PPO((8,), BinghamRotationHead(), PPOConfig(ent_coef=ent_coef), seed=0)
+        action, log_prob, value = ppo.policy.act_with_info(torch.as_tensor(obs[:, 0]))
+        segment = {
+            "obs": obs,
+            "action": action.numpy()[:, None],
+            "reward": rng.normal(size=(n, 1)),
+            "next_obs": obs,
+            "terminated": np.zeros((n, 1)),
+            "truncated": np.zeros((n, 1)),
+            "log_prob": log_prob.numpy()[:, None],
+            "value": value.numpy()[:, None],
+        }
+        learners.append((ppo, segment))
+    minibatches = PPOConfig().n_epochs * math.ceil(n / PPOConfig().batch_size)
+    times: list[list[float]] = [[], []]
+    for _ in range(trials):
+        for spent, (ppo, segment) in zip(times, learners, strict=True):
+            ppo.add({**segment, "policy_version": ppo.version})
+            spent.append(timed(ppo.train) / minibatches * 1e3)
+    return statistics.median(times[0]), statistics.median(times[1])
+
+
+def bench_pointnet(trials: int) -> dict[str, tuple[int, float]]:
+    """Parameters and seconds per forward+backward of each PointNet preset.
+
+    Batch 256, 100 points of 6 numbers per cloud.
+    """
+    from bpp.networks import PointNetConfig, PointNetEncoder
+
+    torch.manual_seed(0)
+    x = torch.randn(256, 100, 6)
+    nets = {
+        "full": PointNetEncoder(PointNetConfig.full()),
+        "small": PointNetEncoder(PointNetConfig.small()),
+    }
+    seconds: dict[str, list[float]] = {name: [] for name in nets}
+    for _ in range(trials):
+        for name, net in nets.items():
+            seconds[name].append(timed(lambda net=net: net(x).sum().backward()))
+    return {
+        name: (sum(p.numel() for p in net.parameters()), statistics.median(seconds[name]))
+        for name, net in nets.items()
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--only",
+        default=",".join(BENCHMARKS),
+        help=f"comma-separated benchmarks to run, of {', '.join(BENCHMARKS)} (default: all)",
+    )
     parser.add_argument("--trials", type=int, default=5, help="alternating trials per benchmark")
     parser.add_argument("--sac-steps", type=int, default=200, help="SAC gradient steps per trial")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -285,6 +307,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.sac_warmup < 1:
         parser.error(f"--sac-warmup must be >= 1, got {args.sac_warmup}")
+    only = args.only.split(",")
+    unknown = sorted(set(only) - set(BENCHMARKS))
+    if unknown:
+        parser.error(f"unknown benchmarks {unknown}; allowed: {', '.join(BENCHMARKS)}")
     torch.set_num_threads(args.threads)
     if args.sac_trial:
         print(sac_trial(args.sac_trial, args.sac_steps, args.sac_warmup))
@@ -292,37 +318,43 @@ def main() -> None:
     data = random_transitions(np.random.default_rng(0), N_DATA)
 
     print(f"threads={args.threads} trials={args.trials} (medians)")
-    sac = bench_sac(args.sac_steps, args.trials, args.threads, args.sac_warmup)
-    ours, theirs, floor = sac["ours"], sac["sb3"], sac["gemms"]
-    print(
-        f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
-        f"   ratio {ours / theirs:5.2f}x   (timed after {args.sac_warmup} updates)"
-    )
-    print(
-        f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "
-        f"{floor:6.1f} updates/s = {floor / theirs:4.2f}x SB3"
-    )
-    cut = sac["products-only-actor"]
-    print(
-        "  bound: ours with the actor's sampling and backward cut to their 4 products runs at "
-        f"{cut:6.1f} updates/s = {cut / theirs:4.2f}x SB3"
-    )
-    for hidden in ((64, 64), (256, 256)):
-        ours, theirs = bench_ppo(data, hidden, args.trials)
-        name = "x".join(map(str, hidden))
+    if "sac" in only:
+        sac = bench_sac(args.sac_steps, args.trials, args.threads, args.sac_warmup)
+        ours, theirs, floor = sac["ours"], sac["sb3"], sac["gemms"]
         print(
-            f"PPO {name:7s} batch 64    ours {ours:8.0f} samples/s   SB3 {theirs:8.0f} samples/s"
-            f"   ratio {ours / theirs:5.2f}x"
+            f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
+            f"   ratio {ours / theirs:5.2f}x   (timed after {args.sac_warmup} updates)"
         )
-    try:
+        print(
+            f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "
+            f"{floor:6.1f} updates/s = {floor / theirs:4.2f}x SB3"
+        )
+    if "ppo" in only:
+        for hidden in ((64, 64), (256, 256)):
+            ours, theirs = bench_ppo(data, hidden, args.trials)
+            name = "x".join(map(str, hidden))
+            print(
+                f"PPO {name:7s} batch 64    ours {ours:8.0f} samples/s   SB3 {theirs:8.0f}"
+                f" samples/s   ratio {ours / theirs:5.2f}x"
+            )
+    if "heads" in only:
         gpp, bpp = bench_heads(max(args.sac_steps // 4, 10), args.trials)
-    except (ValueError, RuntimeError) as err:  # the head library reports its own failure
-        print(f"SAC head cost (ours)    BPP head failed inside an update: {err}")
-        return
-    print(
-        f"SAC head cost (ours)    GPP {gpp:8.1f} updates/s   BPP {bpp:8.1f} updates/s"
-        f"   BPP update takes {gpp / bpp:5.2f}x the GPP update's time"
-    )
+        print(
+            f"SAC head cost (ours)    GPP {gpp:8.1f} updates/s   BPP {bpp:8.1f} updates/s"
+            f"   BPP update takes {gpp / bpp:5.2f}x the GPP update's time"
+        )
+    if "ppo-bpp" in only:
+        skipped, included = bench_ppo_bpp(args.trials)
+        print(
+            f"PPO BPP 64x64 batch 64  ent_coef=0 {skipped:6.2f} ms/minibatch   ent_coef=0.01"
+            f" {included:6.2f} ms/minibatch   ratio {included / skipped:5.2f}x"
+        )
+    if "pointnet" in only:
+        for name, (params, seconds) in bench_pointnet(args.trials).items():
+            print(
+                f"PointNet {name:5s} batch 256, 100 points   {params:9,d} parameters"
+                f"   forward+backward {seconds:7.3f} s"
+            )
 
 
 if __name__ == "__main__":

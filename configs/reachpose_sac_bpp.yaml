@@ -19,6 +19,8 @@ sac:
   tau: 0.005
   gamma: 0.99
   learning_starts: 100
+  # SB3's schedule: one gradient step per vector step of each actor, which
+  # with num_envs 1 is one per transition (replay_ratio 1.0).
   train_freq: 1
   gradient_steps: 1
   n_critics: 2

@@ -17,8 +17,10 @@ sac:
   buffer_size: 20000
   batch_size: 64
   learning_starts: 256
-  train_freq: 1
-  gradient_steps: 1
+  # One gradient step per received transition, 8 per vector step of the 8
+  # envs: the rate this run was tuned at. SB3's train_freq=1, gradient_steps=1
+  # would mean one step per vector step, 8x fewer (replay_ratio 0.125).
+  replay_ratio: 1.0
   n_critics: 1
   ent_coef: auto_0.01
   net:

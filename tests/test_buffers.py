@@ -143,3 +143,33 @@ def test_rollout_buffer_capacity_and_minibatches():
         torch.testing.assert_close(mb["return"], mb["obs"][:, 0])
     assert sizes == [4, 4, 2]
     assert sorted(seen) == list(range(10))
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=needs_cuda)])
+def test_buffers_on_a_device_store_and_sample_there_like_on_the_cpu(device):
+    reference, buf = (
+        ReplayBuffer(8, (2,), 1, seed=5),
+        ReplayBuffer(8, (2,), 1, seed=5, device=device),
+    )
+    for b in (reference, buf):
+        b.add(transitions(0, 11))
+    assert buf.storage.device.type == device
+    sample, expected = buf.sample(16), reference.sample(16)
+    for k, v in sample.items():
+        assert v.device.type == device
+        torch.testing.assert_close(v.cpu(), expected[k])  # same indices on every device
+    state = buf.state_dict()
+    assert state["storage"].device.type == "cpu"
+    reference.load_state_dict(state)
+    torch.testing.assert_close(reference.sample(16)["obs"], buf.sample(16)["obs"].cpu())
+
+    rollout = RolloutBuffer(6, (2,), 1, device=device)
+    idx = torch.arange(6, dtype=torch.float32)
+    rollout.add(idx[:, None].expand(6, 2), idx[:, None], idx, idx, idx, idx)
+    batches = list(rollout.minibatches(4, torch.Generator().manual_seed(0)))
+    assert all(v.device.type == device for mb in batches for v in mb.values())
+    perm = torch.randperm(6, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(torch.cat([mb["log_prob"] for mb in batches]).cpu(), perm.float())

@@ -6,7 +6,7 @@ from bpp import kernels
 
 
 def test_shipped_kernels():
-    assert kernels.available_kernels() == ["chebyshev", "ensemble_mlp", "kent"]
+    assert kernels.available_kernels() == ["chebyshev", "kent"]
 
 
 def test_disabled_by_environment(monkeypatch):

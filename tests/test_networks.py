@@ -1,14 +1,11 @@
 """Shapes, equivalences and initialisation of bpp.networks."""
 
-import math
-
 import pytest
 import torch
 from torch import nn
 
 from bpp.networks import (
     MLP,
-    EnsembleMLP,
     FlattenEncoder,
     NetworkConfig,
     PointNetConfig,
@@ -34,40 +31,6 @@ def test_mlp_and_activation_errors():
         MLP(0, 3)
     with pytest.raises(ValueError, match="unknown activation"):
         make_activation("swish")  # type: ignore[arg-type]
-
-
-def test_ensemble_matches_separate_mlps():
-    torch.manual_seed(0)
-    ens = EnsembleMLP(3, 4, 2, hidden=(8, 6), activation="relu")
-    x = torch.randn(5, 4)
-    per_member = torch.randn(3, 5, 4)
-    out_shared, out_each = ens(x), ens(per_member)
-    assert out_shared.shape == (3, 5, 2)
-    for i in range(3):
-        h, g = x, per_member[i]
-        for layer, (w, b) in enumerate(zip(ens.weights, ens.biases, strict=True)):
-            h, g = h @ w[i] + b[i, 0], g @ w[i] + b[i, 0]
-            if layer < 2:
-                h, g = torch.relu(h), torch.relu(g)
-        torch.testing.assert_close(out_shared[i], h)
-        torch.testing.assert_close(out_each[i], g)
-
-
-def test_ensemble_init_is_pytorch_linear_default():
-    torch.manual_seed(0)
-    ens = EnsembleMLP(2, 400, 1, hidden=(300,))
-    w = ens.weights[0].detach()
-    bound = 1.0 / math.sqrt(400)
-    assert float(w.abs().max()) <= bound
-    # U(-a, a) has std a / sqrt(3).
-    assert abs(float(w.std()) - bound / math.sqrt(3)) < 0.02 * bound
-    assert float(ens.biases[1].detach().abs().max()) <= 1.0 / math.sqrt(300)
-
-
-def test_ensemble_rejects_wrong_input():
-    ens = EnsembleMLP(2, 4, 1, hidden=(8,))
-    with pytest.raises(ValueError, match="EnsembleMLP expects"):
-        ens(torch.randn(3, 5, 4))
 
 
 def test_pointnet_full_widths_are_the_papers():

@@ -25,8 +25,9 @@ def linear_ppo(**cfg) -> PPO:
     return ppo
 
 
-def test_loss_matches_hand_computation():
-    ppo = linear_ppo(ent_coef=0.01, vf_coef=0.5, clip_range=0.2)
+@pytest.mark.parametrize("ent_coef", [0.0, 0.01])
+def test_loss_matches_hand_computation(ent_coef):
+    ppo = linear_ppo(ent_coef=ent_coef, vf_coef=0.5, clip_range=0.2)
     obs = torch.tensor([[1.0], [2.0], [-1.0]])
     action = torch.tensor([[0.5], [2.0], [0.5]])
     # mean = (0.5, 1, -0.5), std 1: log pi = -0.5 (a - mean)^2 - 0.5 log 2 pi
@@ -54,11 +55,49 @@ def test_loss_matches_hand_computation():
     assert m["value_loss"] == pytest.approx(0.5, rel=1e-6)
     entropy = 0.5 * math.log(2 * math.pi * math.e)
     assert m["entropy"] == pytest.approx(entropy, rel=1e-6)
-    expected = policy_loss - 0.01 * entropy + 0.5 * 0.5
+    expected = policy_loss - ent_coef * entropy + 0.5 * 0.5
     assert float(loss.detach()) == pytest.approx(expected, rel=1e-5)
     kl = sum((r - 1) - math.log(r) for r in ratio) / 3
     assert m["approx_kl"] == pytest.approx(kl, rel=1e-5)
     assert m["clip_fraction"] == pytest.approx(2 / 3)
+
+
+class _NoBackward(torch.autograd.Function):
+    """The identity, whose backward fails: marks a tensor that must stay out of backward."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        raise AssertionError("the entropy took part in backward")
+
+
+class EntropyOutOfBackwardHead(DiagGaussianHead):
+    """A diagonal Gaussian whose entropy fails if it takes part in a backward pass."""
+
+    def distribution(self, params):
+        dist = super().distribution(params)
+        entropy = dist.entropy
+        dist.entropy = lambda: _NoBackward.apply(entropy())
+        return dist
+
+
+def test_entropy_takes_no_part_in_backward_at_zero_ent_coef():
+    rng = np.random.default_rng(0)
+    for ent_coef in (0.0, 0.01):
+        torch.manual_seed(0)
+        cfg = PPOConfig(n_steps=8, batch_size=4, n_epochs=1, ent_coef=ent_coef)
+        ppo = PPO((3,), EntropyOutOfBackwardHead(1), cfg, state_independent=[1])
+        ppo.add(segment(ppo, 8, 1, rng))
+        if ent_coef > 0:
+            with pytest.raises(AssertionError, match="entropy took part in backward"):
+                ppo.train()
+            continue
+        m = ppo.train()  # log_std starts at 0 and moves by at most lr per step
+        assert m["entropy"] == pytest.approx(0.5 * math.log(2 * math.pi * math.e), abs=1e-3)
+        assert m["entropy_loss"] == -m["entropy"]
 
 
 def test_value_clipping():
@@ -257,3 +296,30 @@ def test_same_update_as_stable_baselines3():
         torch.testing.assert_close(mine.weight, sb3_layer.weight, rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(mine.bias, sb3_layer.bias, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(ours.policy.constants, sp.log_std, rtol=1e-4, atol=1e-6)
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=needs_cuda)])
+def test_a_learner_on_a_device_keeps_its_state_there_and_learns_like_on_the_cpu(device):
+    def make(on: str) -> PPO:
+        torch.manual_seed(0)  # the same initial weights on every device
+        cfg = PPOConfig(n_steps=32, batch_size=8, n_epochs=2)
+        return PPO((3,), DiagGaussianHead(1), cfg, state_independent=[1], device=on)
+
+    reference, ppo = make("cpu"), make(device)
+    seg = segment(reference, 32, 1, np.random.default_rng(0))
+    for learner in (reference, ppo):
+        learner.add(seg)
+    assert ppo.rollout.obs.device.type == device
+    expected, got = reference.train(), ppo.train()
+    assert got == pytest.approx(expected, rel=1e-4, abs=1e-6)
+    assert all(p.device.type == device for p in ppo.policy.parameters())
+    assert all(st["exp_avg"].device.type == device for st in ppo.optimizer.state.values())
+    for p, q in zip(reference.policy.parameters(), ppo.policy.parameters(), strict=True):
+        torch.testing.assert_close(q.cpu(), p, rtol=1e-4, atol=1e-6)
+    resumed = make("cpu")
+    resumed.load_state_dict(ppo.state_dict())
+    for p, q in zip(resumed.policy.parameters(), ppo.policy.parameters(), strict=True):
+        torch.testing.assert_close(q.cpu(), p, rtol=0, atol=0)

@@ -53,16 +53,18 @@ class PointHead(PolicyHead):
         return -7.0
 
 
-def linear_sac(**cfg) -> SAC:
+def linear_sac(device: str = "cpu", **cfg) -> SAC:
     """obs 1, action 1, linear actor a = 0.5 s + 0.1, linear twin critics:
     Q1 = s + 2 a, Q2 = 0.5 s - a + 0.3 (targets equal to them)."""
-    sac = SAC((1,), PointHead(), SACConfig(net=LINEAR, **cfg))
+    sac = SAC((1,), PointHead(), SACConfig(net=LINEAR, **cfg), device=device)
     with torch.no_grad():
         sac.policy.mlp[0].weight.fill_(0.5)
         sac.policy.mlp[0].bias.fill_(0.1)
-        w, b = sac.critic.q.weights[0], sac.critic.q.biases[0]  # (2, 2, 1), (2, 1, 1)
-        w.copy_(torch.tensor([[[1.0], [2.0]], [[0.5], [-1.0]]]))
-        b.copy_(torch.tensor([[[0.0]], [[0.3]]]))
+        q1, q2 = (q[0] for q in sac.critic.q_networks)  # Linear(2, 1) over [s, a]
+        q1.weight.copy_(torch.tensor([[1.0, 2.0]]))
+        q1.bias.fill_(0.0)
+        q2.weight.copy_(torch.tensor([[0.5, -1.0]]))
+        q2.bias.fill_(0.3)
     sac.critic_target.load_state_dict(sac.critic.state_dict())
     return sac
 
@@ -157,19 +159,78 @@ def test_fixed_ent_coef_is_not_learned_and_target_entropy_defaults_to_head():
     assert not sac.log_alpha.requires_grad
 
 
+def transitions(n: int) -> dict[str, Tensor]:
+    """``n`` transitions (copies of BATCH's rows)."""
+    return {k: v.repeat_interleave(n // 2 + 1, 0)[:n] for k, v in BATCH.items()}
+
+
 def test_updates_due_follows_sb3_schedule():
     sac = SAC((1,), PointHead(), SACConfig(net=LINEAR, learning_starts=100))
-    data = {k: v.repeat(50, 1) if v.dim() == 2 else v.repeat(50) for k, v in BATCH.items()}
-    sac.add(data)  # 100 transitions: nothing due yet
+    sac.add(transitions(100))  # 100 transitions: nothing due yet
     assert sac.updates_due == 0
-    sac.add({k: v[:1] for k, v in BATCH.items()})  # step 101 trains once
+    sac.add(transitions(1))  # step 101 trains once
     assert sac.updates_due == 1
     sac.train(1)
     assert sac.updates_due == 0
-    every4 = SAC((1,), PointHead(), SACConfig(net=LINEAR, learning_starts=0, train_freq=4,
-                                               gradient_steps=3))  # fmt: skip
-    every4.add({k: v.repeat(5, 1) if v.dim() == 2 else v.repeat(5) for k, v in BATCH.items()})
-    assert every4.updates_due == 2 * 3 + 0  # 10 steps -> rounds at 4 and 8
+    cfg = SACConfig(net=LINEAR, learning_starts=0, train_freq=4, gradient_steps=3)
+    every4 = SAC((1,), PointHead(), cfg)
+    every4.add(transitions(10))
+    assert every4.updates_due == 2 * 3  # 10 steps -> rounds at 4 and 8
+
+
+def test_sb3_schedule_counts_vector_steps_of_each_actor():
+    # SB3 with a VecEnv of 8: num_timesteps grows by 8 per vector step, and it
+    # trains gradient_steps times every train_freq vector steps, once
+    # num_timesteps > learning_starts.
+    cfg = SACConfig(net=LINEAR, learning_starts=20, train_freq=2, gradient_steps=3)
+    sac = SAC((1,), PointHead(), cfg, n_envs=8)
+    sb3_updates, num_timesteps = [], 0
+    for vector_step in range(1, 11):
+        num_timesteps += 8
+        if vector_step % cfg.train_freq == 0 and num_timesteps > cfg.learning_starts:
+            sb3_updates.append(cfg.gradient_steps)
+        assert sac.target_updates(num_timesteps) == sum(sb3_updates)
+    assert sum(sb3_updates) == 4 * 3  # rounds at vector steps 4, 6, 8, 10
+    # Transitions arriving from several actors count alike: 10 vector steps of
+    # 8 envs each, in any split, are due the same updates.
+    sac.add(transitions(80))
+    assert sac.updates_due == 12
+    assert SAC((1,), PointHead(), cfg, n_envs=1).target_updates(80) == 3 * (40 - 10)
+    with pytest.raises(ValueError, match="n_envs"):
+        SAC((1,), PointHead(), cfg, n_envs=0)
+
+
+@pytest.mark.parametrize(
+    ("ratio", "received", "due"),
+    [(1.0, 10, 0), (1.0, 11, 1), (1.0, 42, 32), (0.25, 42, 8), (1 / 3, 13, 1), (1 / 3, 40, 10),
+     (4.0, 12, 8)],
+)  # fmt: skip
+def test_replay_ratio_schedule(ratio, received, due):
+    sac = SAC((1,), PointHead(), SACConfig(net=LINEAR, learning_starts=10, replay_ratio=ratio),
+              n_envs=8)  # fmt: skip
+    assert sac.target_updates(received) == due  # n_envs plays no part
+    sac.add(transitions(received))
+    assert sac.updates_due == due
+    if due:
+        sac.train(min(due, 2))
+        assert sac.updates_due == due - min(due, 2)
+
+
+def test_replay_ratio_matches_sb3_schedule_on_average():
+    # r = gradient_steps / (train_freq * n_envs): equal counts at every round's end.
+    sb3 = SAC((1,), PointHead(), SACConfig(net=LINEAR, learning_starts=16, train_freq=2,
+                                           gradient_steps=4), n_envs=4)  # fmt: skip
+    ratio = SAC((1,), PointHead(), SACConfig(net=LINEAR, learning_starts=16, replay_ratio=0.5))
+    for t in range(16, 200, 8):
+        assert ratio.target_updates(t) == sb3.target_updates(t)
+
+
+def test_replay_ratio_excludes_the_sb3_schedule_fields():
+    with pytest.raises(ValidationError, match="replay_ratio replaces"):
+        SACConfig(replay_ratio=1.0, gradient_steps=8)
+    with pytest.raises(ValidationError, match="replay_ratio"):
+        SACConfig(replay_ratio=0.0)
+    assert SACConfig(replay_ratio=0.5).replay_ratio == 0.5
 
 
 def test_state_dict_resume_is_exact():
@@ -238,19 +299,20 @@ def test_same_updates_as_stable_baselines3():
     theirs.set_logger(configure(folder=None, format_strings=[]))
     ours = SAC((3,), TanhGaussianHead(1, -1.0, 1.0), SACConfig(net=NetworkConfig(hidden=(16, 16))))
     actor = theirs.actor
+
+    def linears(net: torch.nn.Module) -> list[torch.nn.Linear]:
+        return [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
+
     with torch.no_grad():
-        mine = [m for m in ours.policy.mlp if isinstance(m, torch.nn.Linear)]
-        sb3_lin = [m for m in actor.latent_pi if isinstance(m, torch.nn.Linear)]
+        mine, sb3_lin = linears(ours.policy.mlp), linears(actor.latent_pi)
         for a, b in zip(mine[:2], sb3_lin, strict=True):
             a.weight.copy_(b.weight)
             a.bias.copy_(b.bias)
         mine[2].weight.copy_(torch.cat([actor.mu.weight, actor.log_std.weight]))
         mine[2].bias.copy_(torch.cat([actor.mu.bias, actor.log_std.bias]))
-        for i, qf in enumerate(theirs.critic.q_networks):
-            lin = [m for m in qf if isinstance(m, torch.nn.Linear)]
-            for layer, m in enumerate(lin):
-                ours.critic.q.weights[layer][i].copy_(m.weight.T)
-                ours.critic.q.biases[layer][i, 0].copy_(m.bias)
+        for our_q, their_q in zip(ours.critic.q_networks, theirs.critic.q_networks, strict=True):
+            our_q.load_state_dict(dict(zip(our_q.state_dict(), their_q.state_dict().values(),
+                                           strict=True)))  # fmt: skip
     ours.critic_target.load_state_dict(ours.critic.state_dict())
 
     gen = torch.Generator().manual_seed(1)
@@ -274,17 +336,16 @@ def test_same_updates_as_stable_baselines3():
         ours.update(b)
 
     torch.testing.assert_close(ours.log_alpha.detach(), theirs.log_ent_coef.detach())
-    q0 = [m for m in theirs.critic.q_networks[0] if isinstance(m, torch.nn.Linear)]
-    q0_target = [m for m in theirs.critic_target.q_networks[0] if isinstance(m, torch.nn.Linear)]
-    for layer in range(3):
-        torch.testing.assert_close(
-            ours.critic.q.weights[layer][0], q0[layer].weight.T, rtol=1e-4, atol=1e-6
-        )
-        torch.testing.assert_close(
-            ours.critic_target.q.weights[layer][0], q0_target[layer].weight.T, rtol=1e-4, atol=1e-6
-        )
-    torch.testing.assert_close(mine[0].weight, sb3_lin[0].weight, rtol=1e-4, atol=1e-6)
+    pairs = [(ours.critic, theirs.critic), (ours.critic_target, theirs.critic_target)]
+    for our_critic, their_critic in pairs:
+        for our_q, their_q in zip(our_critic.q_networks, their_critic.q_networks, strict=True):
+            for a, b in zip(linears(our_q), linears(their_q), strict=True):
+                torch.testing.assert_close(a.weight, b.weight, rtol=1e-4, atol=1e-6)
+                torch.testing.assert_close(a.bias, b.bias, rtol=1e-4, atol=1e-6)
+    for a, b in zip(mine[:2], sb3_lin, strict=True):
+        torch.testing.assert_close(a.weight, b.weight, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(mine[2].weight[:1], actor.mu.weight, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(mine[2].weight[1:], actor.log_std.weight, rtol=1e-4, atol=1e-6)
 
 
 def test_pointnet_critics_have_their_own_encoders():
@@ -304,3 +365,29 @@ def test_pointnet_critics_have_their_own_encoders():
     after = sac.critic.encoders[1].parameters()
     assert any(not torch.equal(b, p) for b, p in zip(before, after, strict=True))
     assert sac.policy.act(obs[:3]).shape == (3, 2)
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=needs_cuda)])
+def test_a_learner_on_a_device_keeps_its_state_there_and_learns_like_on_the_cpu(device):
+    # PointHead has no sampling noise, so the devices must agree to rounding.
+    cfg = {"ent_coef": "auto", "gamma": 0.9, "learning_rate": 1e-2, "learning_starts": 0}
+    reference, sac = linear_sac(**cfg), linear_sac(device, **cfg)
+    for learner in (reference, sac):
+        learner.add(transitions(64))
+    expected, got = reference.train(3), sac.train(3)
+    assert got == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert all(p.device.type == device for p in sac.policy.parameters())
+    assert all(p.device.type == device for p in sac.critic_target.parameters())
+    assert sac.log_alpha.device.type == device and sac.replay.storage.device.type == device
+    assert all(v.device.type == device for v in sac.replay.sample(2).values())
+    for opt in (sac.actor_opt, sac.critic_opt, sac.alpha_opt):
+        assert all(st["exp_avg"].device.type == device for st in opt.state.values())
+    for p, q in zip(reference.critic.parameters(), sac.critic.parameters(), strict=True):
+        torch.testing.assert_close(q.cpu(), p, rtol=1e-5, atol=1e-6)
+    # A checkpoint taken on the device resumes on the CPU.
+    resumed = linear_sac(**cfg)
+    resumed.load_state_dict(sac.state_dict())
+    assert resumed.train(2) == pytest.approx(sac.train(2), rel=1e-5, abs=1e-6)

@@ -1,12 +1,18 @@
 """Experience storage for the learner: SAC's replay buffer and PPO's rollout buffer.
 
 Both are preallocated float32 tensors, so their memory is fixed at
-construction and reported by ``nbytes``. Transition batches are mappings of
-arrays (numpy or torch) with the keys of :data:`TRANSITION_KEYS`.
+construction and reported by ``nbytes``. They live on the learner's
+``device``: incoming batches (numpy or torch, usually on the CPU) are
+copied there once when added, and minibatches are gathered there, so a GPU
+learner moves no data between host and device per gradient step. Samplers
+draw their indices from a CPU generator, so a seed gives the same
+minibatches on every device. Transition batches are mappings of arrays with
+the keys of :data:`TRANSITION_KEYS`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
@@ -21,7 +27,10 @@ TRANSITION_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "truncat
 
 
 def as_float_tensor(x: Any, name: str) -> Tensor:
-    """``x`` (numpy, torch, list, bools) as a float32 CPU tensor; ValueError if non-finite."""
+    """``x`` (numpy, torch, list, bools) as a float32 tensor; ValueError if non-finite.
+
+    A torch tensor keeps its device; anything else lands on the CPU.
+    """
     t = torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x)
     t = t.to(torch.float32)
     if not bool(torch.isfinite(t).all()):
@@ -51,6 +60,7 @@ class ReplayBuffer:
         action_dim: size of one action.
         max_bytes: refuse (ValueError) a buffer larger than this.
         seed: seed of the sampler's own generator.
+        device: where the storage lives and samples are returned.
 
     Memory is ``capacity * (2 * prod(obs_shape) + action_dim + 2) * 4`` bytes,
     exactly ``nbytes``.
@@ -63,6 +73,7 @@ class ReplayBuffer:
         action_dim: int,
         max_bytes: int = 8 * 2**30,
         seed: int = 0,
+        device: torch.device | str = "cpu",
     ) -> None:
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
@@ -79,7 +90,8 @@ class ReplayBuffer:
                 f" over max_bytes={max_bytes}; lower buffer_size or raise max_bytes"
             )
         self.capacity = capacity
-        self.storage = torch.zeros(capacity, width, dtype=torch.float32)
+        self.device = torch.device(device)
+        self.storage = torch.zeros(capacity, width, dtype=torch.float32, device=self.device)
         o, a = self.obs_dim, self.action_dim
         # Column slices of one row.
         self._obs = slice(0, o)
@@ -131,7 +143,7 @@ class ReplayBuffer:
         )
         if n > self.capacity:
             rows = rows[-self.capacity :]
-        self._write(rows)
+        self._write(rows.to(self.device))
         return n
 
     def _write(self, rows: Tensor) -> None:
@@ -147,11 +159,12 @@ class ReplayBuffer:
         """``batch_size`` transitions drawn uniformly with replacement (as SB3).
 
         Returns views ``obs (B, *obs_shape)``, ``action (B, a)``, ``reward (B,)``,
-        ``next_obs (B, *obs_shape)``, ``terminated (B,)``.
+        ``next_obs (B, *obs_shape)``, ``terminated (B,)``, on :attr:`device`.
         """
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = torch.randint(0, self.size, (batch_size,), generator=self.generator)
+        idx = idx.to(self.device)
         rows = self.storage.index_select(0, idx)
         return {
             "obs": rows[:, self._obs].reshape(batch_size, *self.obs_shape),
@@ -162,9 +175,12 @@ class ReplayBuffer:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        """The filled rows, the write position and the sampler state (restores exactly)."""
+        """The filled rows (a CPU copy), the write position and the sampler state.
+
+        Restores exactly, onto a buffer on any device.
+        """
         return {
-            "storage": self.storage[: self.size].clone(),
+            "storage": self.storage[: self.size].to("cpu", copy=True),
             "pos": self.pos,
             "size": self.size,
             "generator": self.generator.get_state(),
@@ -178,7 +194,7 @@ class ReplayBuffer:
                 f"replay state of shape {tuple(storage.shape)} does not fit a buffer of"
                 f" {self.capacity} x {self.storage.shape[1]}"
             )
-        self.storage[:size] = storage
+        self.storage[:size] = storage.to(self.device)
         self.size = size
         self.pos = int(state["pos"])
         self.generator.set_state(state["generator"])
@@ -232,20 +248,29 @@ class RolloutBuffer:
         capacity: samples per rollout (SB3: ``n_steps * n_envs``).
         obs_shape: shape of one observation.
         action_dim: size of one action.
+        device: where the samples live and minibatches are returned.
     """
 
-    def __init__(self, capacity: int, obs_shape: Sequence[int], action_dim: int) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        obs_shape: Sequence[int],
+        action_dim: int,
+        device: torch.device | str = "cpu",
+    ) -> None:
         if capacity < 1:
             raise ValueError(f"rollout capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self.obs_shape = tuple(int(s) for s in obs_shape)
         self.action_dim = int(action_dim)
-        self.obs = torch.zeros(capacity, *self.obs_shape)
-        self.action = torch.zeros(capacity, self.action_dim)
-        self.log_prob = torch.zeros(capacity)
-        self.value = torch.zeros(capacity)
-        self.advantage = torch.zeros(capacity)
-        self.ret = torch.zeros(capacity)
+        self.device = torch.device(device)
+        zeros = functools.partial(torch.zeros, device=self.device)
+        self.obs = zeros(capacity, *self.obs_shape)
+        self.action = zeros(capacity, self.action_dim)
+        self.log_prob = zeros(capacity)
+        self.value = zeros(capacity)
+        self.advantage = zeros(capacity)
+        self.ret = zeros(capacity)
         self.size = 0
 
     @property
@@ -270,15 +295,18 @@ class RolloutBuffer:
         advantage: Tensor,
         ret: Tensor,
     ) -> int:
-        """Append ``n`` flat samples (leading dim ``n``); keeps what fits, returns that count."""
+        """Append ``n`` flat samples (leading dim ``n``, any device); keeps what fits.
+
+        Returns the number kept.
+        """
         n = min(obs.shape[0], self.capacity - self.size)
         s = slice(self.size, self.size + n)
-        self.obs[s] = obs[:n]
-        self.action[s] = action[:n]
-        self.log_prob[s] = log_prob[:n]
-        self.value[s] = value[:n]
-        self.advantage[s] = advantage[:n]
-        self.ret[s] = ret[:n]
+        self.obs[s] = obs[:n].to(self.device)
+        self.action[s] = action[:n].to(self.device)
+        self.log_prob[s] = log_prob[:n].to(self.device)
+        self.value[s] = value[:n].to(self.device)
+        self.advantage[s] = advantage[:n].to(self.device)
+        self.ret[s] = ret[:n].to(self.device)
         self.size += n
         return n
 
@@ -288,8 +316,11 @@ class RolloutBuffer:
     def minibatches(
         self, batch_size: int, generator: torch.Generator
     ) -> Iterator[dict[str, Tensor]]:
-        """One epoch: a random permutation of the stored samples, in chunks of ``batch_size``."""
-        perm = torch.randperm(self.size, generator=generator)
+        """One epoch: a random permutation of the stored samples, in chunks of ``batch_size``.
+
+        ``generator`` is a CPU generator; the minibatches are on :attr:`device`.
+        """
+        perm = torch.randperm(self.size, generator=generator).to(self.device)
         for start in range(0, self.size, batch_size):
             idx = perm[start : start + batch_size]
             yield {

@@ -17,6 +17,10 @@ For each of ``n_epochs`` epochs, over random minibatches of the rollout:
 - ``L = L_clip + ent_coef L_H + vf_coef L_V``; one Adam step after clipping
   the global gradient norm to ``max_grad_norm``.
 
+With ``ent_coef = 0`` the entropy term is left out of ``L`` (its gradient
+would be multiplied by zero) and the logged entropy is computed without
+gradient.
+
 Metrics are accumulated as tensors and read once per :meth:`PPO.train`, not
 per minibatch as SB3 does.
 """
@@ -33,9 +37,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 from bpp.algos.buffers import RolloutBuffer, as_float_tensor, compute_gae, require_keys
-from bpp.algos.optim import adam_step, make_adam, subnormals_flushed
+from bpp.algos.optim import subnormals_flushed
 from bpp.distributions.base import ActionDistribution, PolicyHead
-from bpp.networks import MLP, NetworkConfig, make_encoder, set_grads
+from bpp.networks import MLP, NetworkConfig, make_encoder
 
 
 def _default_ppo_net() -> NetworkConfig:
@@ -173,12 +177,6 @@ class PPOPolicy(nn.Module):
         action = dist.sample()
         return action, dist.log_prob(action), value
 
-    def evaluate_actions(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(value (B,), log_prob (B,), entropy (B,))`` with gradients."""
-        params, value = self(obs)
-        dist = self.head.distribution(params)
-        return value, dist.log_prob(action), dist.entropy()
-
 
 class PPO:
     """The PPO learner.
@@ -191,6 +189,7 @@ class PPO:
         state_independent: see :class:`PPOPolicy`.
         seed: seed of the minibatch shuffler. Parameter initialisation and
             sampling use torch's global generator, which the caller seeds.
+        device: where the policy, its optimizer state and the rollout live.
 
     Usage: actors act with ``policy.act_with_info`` and send segments tagged
     with :attr:`version`; :meth:`add` them; when :attr:`ready`, :meth:`train`
@@ -226,19 +225,25 @@ class PPO:
         n_envs: int = 1,
         state_independent: Sequence[int] = (),
         seed: int = 0,
+        device: torch.device | str = "cpu",
     ) -> None:
         cfg = config or PPOConfig()
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         self.config = cfg
+        self.device = torch.device(device)
         self.obs_shape = tuple(obs_shape)
         self.head = head
         self.policy = PPOPolicy(
             self.obs_shape, head, cfg.net, state_independent, cfg.ortho_init, cfg.log_std_init
-        )
+        ).to(self.device)
         self.params = list(self.policy.parameters())
-        self.optimizer = make_adam(self.params, cfg.learning_rate, cfg.adam_eps)
-        self.rollout = RolloutBuffer(cfg.n_steps * n_envs, self.obs_shape, head.action_dim)
+        self.optimizer = torch.optim.Adam(
+            self.params, lr=cfg.learning_rate, eps=cfg.adam_eps, fused=True
+        )
+        self.rollout = RolloutBuffer(
+            cfg.n_steps * n_envs, self.obs_shape, head.action_dim, self.device
+        )
         self.generator = torch.Generator().manual_seed(seed)
         self.version = 0  # policy version; bumped by every train()
         self.n_updates = 0  # epochs run (SB3's counter)
@@ -268,7 +273,7 @@ class PPO:
             n = int(as_float_tensor(batch["reward"], "reward").numel())
             self.stale_dropped += n
             return 0
-        f = {k: as_float_tensor(batch[k], k) for k in self.SEGMENT_KEYS}
+        f = {k: as_float_tensor(batch[k], k).to(self.device) for k in self.SEGMENT_KEYS}
         if f["reward"].dim() != 2:
             raise ValueError(f"reward must be (T, E), got shape {tuple(f['reward'].shape)}")
         T, E = f["reward"].shape
@@ -351,7 +356,9 @@ class PPO:
     def _loss(self, mb: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """``(loss, metrics (len(METRICS),))`` on one minibatch."""
         cfg = self.config
-        value, log_prob, entropy = self.policy.evaluate_actions(mb["obs"], mb["action"])
+        params, value = self.policy(mb["obs"])
+        dist = self.head.distribution(params)
+        log_prob = dist.log_prob(mb["action"])
         advantages = mb["advantage"]
         if cfg.normalize_advantage and advantages.numel() > 1:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
@@ -365,8 +372,15 @@ class PPO:
             old = mb["value"]
             value = old + (value - old).clamp(-cfg.clip_range_vf, cfg.clip_range_vf)
         value_loss = (mb["return"] - value).square().mean()
-        entropy_loss = -entropy.mean()
-        loss = policy_loss + cfg.ent_coef * entropy_loss + cfg.vf_coef * value_loss
+        if cfg.ent_coef > 0:
+            entropy_loss = -dist.entropy().mean()
+            loss = policy_loss + cfg.ent_coef * entropy_loss + cfg.vf_coef * value_loss
+        else:
+            # Logged only: a zero-weighted term would still run the entropy's
+            # backward (for the Bingham, second derivatives of log N).
+            with torch.no_grad():
+                entropy_loss = -dist.entropy().mean()
+            loss = policy_loss + cfg.vf_coef * value_loss
 
         with torch.no_grad():
             approx_kl = ((ratio - 1.0) - log_ratio).mean()
@@ -386,9 +400,10 @@ class PPO:
 
     def _step(self, loss: Tensor) -> None:
         """One Adam step on ``loss`` after clipping the global gradient norm."""
-        set_grads(loss, self.params)
+        self.optimizer.zero_grad()
+        loss.backward()
         torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm, foreach=True)
-        adam_step(self.optimizer)
+        self.optimizer.step()
 
     # ---- checkpoints ----------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -2,42 +2,34 @@
 
 The learner-side object :class:`SAC` owns the replay buffer, the actor
 (:class:`SACPolicy`, the module actors run), ``n_critics`` Q-networks with
-their Polyak-averaged targets, and the entropy temperature ``alpha``.
+their Polyak-averaged targets (:class:`EnsembleCritic`), and the entropy
+temperature ``alpha``, all on one ``device``.
 
 One gradient step on a batch ``(s, a, r, s', d)`` (``d`` = terminated), in
-SB3's order:
+SB3's order (:meth:`SAC.update`):
 
 1. ``a~, log pi(a~|s)`` from the current actor (reparameterised).
 2. Temperature (``ent_coef='auto'``): ``alpha = exp(log_alpha)`` is read
-   *before* its update; ``L(log_alpha) = -mean(log_alpha * (log pi + H_target))``.
+   *before* its update; ``L(log_alpha) = -mean(log_alpha * (log pi + H_target))``,
+   one Adam step.
 3. Target, without gradient:
    ``y = r + gamma (1 - d) [min_i Q'_i(s', a') - alpha log pi(a'|s')]``, ``a' ~ pi(.|s')``.
 4. Critic: ``L_Q = 1/2 sum_i mean_B (Q_i(s, a) - y)^2``, one Adam step.
-5. Actor, with the *updated* critics: ``L_pi = mean(alpha log pi(a~|s) - min_i Q_i(s, a~))``.
+5. Actor, with the *updated* critics held fixed:
+   ``L_pi = mean(alpha log pi(a~|s) - min_i Q_i(s, a~))``, one Adam step.
 6. Polyak: ``theta' <- (1 - tau) theta' + tau theta`` every ``target_update_interval`` steps.
 
-The maths is SB3's; the speed comes from evaluating the critics as one
-batched ensemble, whose squared-error loss with its gradients and whose
-minimum with its action gradient run on a C++ kernel that keeps a block of
-rows in cache from the forward to the backward pass
-(:meth:`EnsembleCritic.mse_backward`, :meth:`EnsembleCritic.min_q`),
-gradients of the actor loss taken only with respect to the actor (SB3 also
-computes unused critic gradients there), fused Adam, the temperature's Adam
-step fused into the actor's (it is the same Adam; step 2 only needs the
-pre-update value), Adam called through its functional form
-(:func:`adam_step`), an in-place ``_foreach_lerp_`` for the Polyak update,
-and subnormals flushed to zero while training (:mod:`bpp.algos.optim`:
-Adam's moments of dead units otherwise slow a long run down).
+Step 5 computes gradients for the actor only (SB3 also fills the critics'
+``.grad`` there, which its next critic step discards), so the maths and the
+parameters after each step are SB3's.
 
-Measured with ``benchmarks/learner_speed.py`` (one thread, 256x256, batch
-256, each trial in a fresh process, shared 2-core development VM):
-1.48-1.65x SB3's updates/s timed from update 20, 1.71-1.72x from update 1000.
-The 15 products of 256x256 matrices an update needs (SB3: 18) alone would
-run at 3.0-3.5x SB3's rate. The rest is elementwise work and per-operation
-overhead, spread over the whole update: with the actor's sampling, head and
-backward cut to their products (the benchmark's products-only actor), the
-update still ran at only 1.88-1.94x. ``torch.compile`` of the losses, or of the
-actor's sampling, measured no gain over this path here.
+**Schedule.** :meth:`SAC.target_updates` is the number of gradient steps
+due after ``T`` received transitions. SB3's (``replay_ratio=None``):
+``gradient_steps`` at every ``train_freq``-th vector step of each actor,
+that is every ``P = train_freq * n_envs`` transitions once beyond
+``learning_starts``. With ``replay_ratio = r`` it is ``floor(r (T -
+learning_starts))``: SB3's schedule on average is ``r = gradient_steps /
+(train_freq * n_envs)``.
 """
 
 from __future__ import annotations
@@ -48,13 +40,13 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import Tensor, nn
 
 from bpp.algos.buffers import ReplayBuffer
-from bpp.algos.optim import adam_step, make_adam, subnormals_flushed
+from bpp.algos.optim import subnormals_flushed
 from bpp.distributions.base import ActionDistribution, PolicyHead
-from bpp.networks import MLP, EnsembleMLP, NetworkConfig, make_encoder, set_grads
+from bpp.networks import MLP, NetworkConfig, make_encoder
 
 
 class SACConfig(BaseModel):
@@ -75,11 +67,19 @@ class SACConfig(BaseModel):
     learning_starts: int = Field(
         100,
         ge=0,
-        description="Env steps before training starts; actors should act uniformly at random "
-        "until then (SB3).",
+        description="Transitions (over all envs) before training starts; actors should act "
+        "uniformly at random until then (SB3).",
     )
-    train_freq: int = Field(1, ge=1, description="Train every this many env steps.")
+    train_freq: int = Field(
+        1, ge=1, description="Train every this many vector steps of each actor (SB3's meaning)."
+    )
     gradient_steps: int = Field(1, ge=1, description="Gradient steps per training round.")
+    replay_ratio: float | None = Field(
+        None,
+        gt=0,
+        description="Gradient steps per received transition; replaces train_freq and "
+        "gradient_steps when set. SB3's schedule is gradient_steps / (train_freq * n_envs).",
+    )
     target_update_interval: int = Field(
         1, ge=1, description="Polyak-update the targets every this many gradient steps."
     )
@@ -102,6 +102,16 @@ class SACConfig(BaseModel):
     def _check_ent_coef(cls, v: str | float) -> str | float:
         init_ent_coef(v)
         return v
+
+    @model_validator(mode="after")
+    def _one_schedule(self) -> SACConfig:
+        both = {"train_freq", "gradient_steps"} & self.model_fields_set
+        if self.replay_ratio is not None and both:
+            raise ValueError(
+                f"replay_ratio replaces train_freq and gradient_steps; set either replay_ratio "
+                f"or {' and '.join(sorted(both))}, not both"
+            )
+        return self
 
 
 def init_ent_coef(ent_coef: str | float) -> tuple[float, bool]:
@@ -153,9 +163,9 @@ class SACPolicy(nn.Module):
 class EnsembleCritic(nn.Module):
     """``n`` Q-networks ``Q_i(s, a)``, evaluated together: ``(B, ...), (B, a) -> (n, B)``.
 
-    With the flatten encoder all critics share one batched :class:`EnsembleMLP`
-    over ``[s, a]``; with a learned encoder each critic has its own encoder
-    (SB3's ``share_features_extractor=False``) and the MLPs stay batched.
+    Each critic is its own encoder followed by an :class:`MLP` over
+    ``[features, a]`` with one output (SB3's ``q_networks``); the flatten
+    encoder has no parameters, a learned one is trained per critic.
     """
 
     def __init__(
@@ -164,45 +174,18 @@ class EnsembleCritic(nn.Module):
         super().__init__()
         self.n_critics = n_critics
         self.encoders = nn.ModuleList(make_encoder(net, obs_shape) for _ in range(n_critics))
-        self.shared_input = net.encoder == "flatten"
         features = self.encoders[0].features_dim
-        self.q = EnsembleMLP(n_critics, features + action_dim, 1, net.hidden, net.activation)
-
-    def features(self, obs: Tensor) -> Tensor:
-        """Encoded observations: ``(B, f)`` shared by the critics, or ``(n, B, f)``."""
-        if self.shared_input:
-            return self.encoders[0](obs)
-        return torch.stack([enc(obs) for enc in self.encoders])
+        self.q_networks = nn.ModuleList(
+            MLP(features + action_dim, 1, net.hidden, net.activation) for _ in range(n_critics)
+        )
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
-        feats = self.features(obs)
-        if not self.shared_input:
-            action = action.expand(self.n_critics, -1, -1)
-        return self.q(torch.cat([feats, action], dim=-1)).squeeze(-1)
-
-    def mse_backward(
-        self, obs: Tensor, action: Tensor, target: Tensor, scale: float
-    ) -> tuple[Tensor, Tensor]:
-        """``L = scale * sum_{i,b} (Q_i(s_b, a_b) - y_b)^2``, with ``dL/dtheta`` into ``.grad``.
-
-        Returns ``(L, Q)`` detached, shapes ``()`` and ``(n, B)``. With shared
-        inputs this is :meth:`EnsembleMLP.mse_backward` (the fused kernel);
-        learned encoders take autograd through them.
-        """
-        if self.shared_input:
-            x = torch.cat([self.encoders[0](obs), action], dim=-1)
-            return self.q.mse_backward(x, target, scale)
-        with torch.enable_grad():
-            q = self(obs, action)
-            loss = scale * (q - target).square().sum()
-        set_grads(loss, list(self.parameters()))
-        return loss.detach(), q.detach()
-
-    def min_q(self, obs: Tensor, action: Tensor) -> Tensor:
-        """``min_i Q_i(s, a)``, shape ``(B,)``, differentiable in ``action`` only."""
-        with torch.no_grad():
-            feats = self.features(obs)
-        return self.q.min_output(feats, action)
+        return torch.stack(
+            [
+                q(torch.cat([encoder(obs), action], dim=-1)).squeeze(-1)
+                for encoder, q in zip(self.encoders, self.q_networks, strict=True)
+            ]
+        )
 
 
 class SAC:
@@ -212,12 +195,16 @@ class SAC:
         obs_shape: shape of one observation.
         head: the policy head (Gaussian, Bingham, pose...).
         config: hyperparameters.
+        n_envs: envs per actor, that is transitions per vector step of one
+            actor; SB3's ``train_freq`` counts such steps (see :meth:`target_updates`).
         seed: seed of the replay sampler. Parameter initialisation and the
             heads' sampling noise use torch's global generator, which the
             caller seeds.
+        device: where the networks, optimizer states and replay buffer live.
 
     Usage: :meth:`add` transition batches, then :meth:`train` whenever
-    :attr:`updates_due` > 0 (SB3's schedule), or at any rate you choose.
+    :attr:`updates_due` > 0 (the config's schedule), or at any rate you choose.
+    ``policy.state_dict()`` holds the weights, on ``device``.
     """
 
     METRICS = ("critic_loss", "actor_loss", "ent_coef", "ent_coef_loss", "entropy", "q_mean")
@@ -227,35 +214,48 @@ class SAC:
         obs_shape: Sequence[int],
         head: PolicyHead,
         config: SACConfig | None = None,
+        n_envs: int = 1,
         seed: int = 0,
+        device: torch.device | str = "cpu",
     ) -> None:
         cfg = config or SACConfig()
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         self.config = cfg
+        self.n_envs = n_envs
+        self.device = torch.device(device)
         self.obs_shape = tuple(obs_shape)
         self.head = head
-        self.policy = SACPolicy(self.obs_shape, head, cfg.net)
+        self.policy = SACPolicy(self.obs_shape, head, cfg.net).to(self.device)
         self.critic = EnsembleCritic(self.obs_shape, head.action_dim, cfg.n_critics, cfg.net)
+        self.critic.to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.replay = ReplayBuffer(
-            cfg.buffer_size, self.obs_shape, head.action_dim, cfg.max_buffer_bytes, seed
+            cfg.buffer_size,
+            self.obs_shape,
+            head.action_dim,
+            cfg.max_buffer_bytes,
+            seed,
+            self.device,
         )
 
-        alpha0, self.learn_alpha = init_ent_coef(cfg.ent_coef)
-        self.log_alpha = torch.tensor([math.log(alpha0)], requires_grad=self.learn_alpha)
+        alpha0, learn_alpha = init_ent_coef(cfg.ent_coef)
+        self.log_alpha = torch.full(
+            (1,), math.log(alpha0), device=self.device, requires_grad=learn_alpha
+        )
         self.target_entropy = (
             float(cfg.target_entropy)
             if cfg.target_entropy is not None
             else float(head.default_target_entropy())
         )
 
-        self.actor_params = list(self.policy.parameters())
-        self.critic_params = list(self.critic.parameters())
-        self.target_params = list(self.critic_target.parameters())
-        self.critic_opt = make_adam(self.critic_params, cfg.learning_rate)
-        # log_alpha's Adam shares the actor's optimizer: same hyperparameters,
-        # and the update order of SB3 only needs alpha's pre-update value.
-        extra = [self.log_alpha] if self.learn_alpha else []
-        self.actor_opt = make_adam(self.actor_params + extra, cfg.learning_rate)
+        # PyTorch's Adam defaults are SB3's; fused: one kernel per step for all parameters.
+        lr = cfg.learning_rate
+        self.actor_opt = torch.optim.Adam(self.policy.parameters(), lr=lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        self.alpha_opt = (
+            torch.optim.Adam([self.log_alpha], lr=lr, fused=True) if learn_alpha else None
+        )
 
         self.num_timesteps = 0  # transitions added
         self.n_updates = 0  # gradient steps taken
@@ -267,30 +267,43 @@ class SAC:
         self.num_timesteps += n
         return n
 
-    @property
-    def updates_due(self) -> int:
-        """Gradient steps SB3 would have taken by now, minus those taken.
+    def target_updates(self, transitions: int) -> int:
+        """Gradient steps the schedule calls for in all, once ``transitions`` have been received.
 
-        SB3 trains ``gradient_steps`` times at every multiple of ``train_freq``
-        env steps beyond ``learning_starts``.
+        Zero up to ``learning_starts``. With ``replay_ratio = r``:
+        ``floor(r (T - learning_starts))``. Otherwise SB3's: ``gradient_steps``
+        at every multiple of ``P = train_freq * n_envs`` transitions beyond
+        ``learning_starts``, ``gradient_steps * (T // P - learning_starts // P)``.
+        Non-decreasing in ``transitions``.
         """
         cfg = self.config
-        rounds = max(
-            0, self.num_timesteps // cfg.train_freq - cfg.learning_starts // cfg.train_freq
-        )
-        return max(0, rounds * cfg.gradient_steps - self.n_updates)
+        if transitions <= cfg.learning_starts:
+            return 0
+        if cfg.replay_ratio is not None:
+            # Rounded first, so that r = 1/3 gives its update at the 3rd transition.
+            return math.floor(round(cfg.replay_ratio * (transitions - cfg.learning_starts), 9))
+        period = cfg.train_freq * self.n_envs
+        rounds = transitions // period - cfg.learning_starts // period
+        return rounds * cfg.gradient_steps
+
+    @property
+    def updates_due(self) -> int:
+        """Gradient steps the schedule calls for by now, minus those taken (never negative)."""
+        return max(0, self.target_updates(self.num_timesteps) - self.n_updates)
 
     # ---- learning -----------------------------------------------------------
-    def train(self, gradient_steps: int | None = None) -> dict[str, float]:
-        """Take ``gradient_steps`` (default: the config's) steps on replay samples.
+    def train(self, gradient_steps: int) -> dict[str, float]:
+        """Take ``gradient_steps`` steps on replay samples.
 
         Returns the metrics of :attr:`METRICS`, averaged over the steps.
         """
-        steps = self.config.gradient_steps if gradient_steps is None else gradient_steps
-        if steps < 1:
-            raise ValueError(f"gradient_steps must be >= 1, got {steps}")
+        if gradient_steps < 1:
+            raise ValueError(f"gradient_steps must be >= 1, got {gradient_steps}")
         with subnormals_flushed():  # see bpp.algos.optim: Adam's moments go subnormal
-            rows = [self.update(self.replay.sample(self.config.batch_size)) for _ in range(steps)]
+            rows = [
+                self.update(self.replay.sample(self.config.batch_size))
+                for _ in range(gradient_steps)
+            ]
         means = torch.stack(rows).mean(0).tolist()
         return dict(zip(self.METRICS, means, strict=True))
 
@@ -300,7 +313,11 @@ class SAC:
         return self.log_alpha.detach().exp()
 
     def update(self, batch: Mapping[str, Tensor]) -> Tensor:
-        """One SAC gradient step on ``batch``; returns the :attr:`METRICS` as a ``(6,)`` tensor."""
+        """One SAC gradient step on ``batch``; returns the :attr:`METRICS` as a ``(6,)`` tensor.
+
+        ``batch`` holds ``obs (B, *obs_shape)``, ``action (B, a)``, ``reward
+        (B,)``, ``next_obs (B, *obs_shape)`` and ``terminated (B,)`` on :attr:`device`.
+        """
         cfg = self.config
         obs, action = batch["obs"], batch["action"]
         reward, next_obs, terminated = batch["reward"], batch["next_obs"], batch["terminated"]
@@ -310,49 +327,60 @@ class SAC:
 
         # 2. Temperature, read before its own update.
         alpha = self.alpha
-        log_prob_detached = log_prob_pi.detach()
-        ent_coef_loss = -(self.log_alpha.detach() * (log_prob_detached + self.target_entropy))
-        ent_coef_loss = ent_coef_loss.mean()
+        ent_coef_loss = -(self.log_alpha * (log_prob_pi.detach() + self.target_entropy)).mean()
+        if self.alpha_opt is not None:
+            self.alpha_opt.zero_grad()
+            ent_coef_loss.backward()
+            self.alpha_opt.step()
 
         # 3. Soft TD target.
         with torch.no_grad():
             next_action, next_log_prob = self.policy.distribution(next_obs).rsample_with_log_prob()
             next_q = self.critic_target(next_obs, next_action).amin(0)
-            soft_next = next_q - alpha * next_log_prob
-            target_q = torch.addcmul(reward, 1.0 - terminated, soft_next, value=cfg.gamma)
+            target_q = reward + (1.0 - terminated) * cfg.gamma * (next_q - alpha * next_log_prob)
 
-        # 4. Critic step: 0.5 * sum_i mse(Q_i, y) = (0.5 / B) * sum over (i, b).
-        critic_loss, q = self.critic.mse_backward(obs, action, target_q, 0.5 / obs.shape[0])
-        adam_step(self.critic_opt)
+        # 4. Critic step.
+        q = self.critic(obs, action)
+        critic_loss = 0.5 * (q - target_q).square().mean(1).sum()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
 
-        # 5. Actor step against the updated critics; gradients for the actor only.
-        q_pi = self.critic.min_q(obs, action_pi)
-        actor_loss = (alpha * log_prob_pi - q_pi).mean()
-        set_grads(actor_loss, self.actor_params)
-        if self.learn_alpha:
-            # d/dlog_alpha of -mean(log_alpha * (log pi + H_target)).
-            self.log_alpha.grad = -(log_prob_detached + self.target_entropy).mean().reshape(1)
-        adam_step(self.actor_opt)
+        # 5. Actor step against the updated critics, which are held fixed here.
+        self.critic.requires_grad_(False)
+        min_q_pi = self.critic(obs, action_pi).amin(0)
+        self.critic.requires_grad_(True)
+        actor_loss = (alpha * log_prob_pi - min_q_pi).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
 
-        # 6. Polyak update of the targets (at global steps 0, k, 2k, ...).
+        # 6. Polyak update of the targets (at global steps 0, k, 2k, ...), as SB3's polyak_update.
         if self.n_updates % cfg.target_update_interval == 0:
-            torch._foreach_lerp_(self.target_params, self.critic_params, cfg.tau)
+            with torch.no_grad():
+                for target, online in zip(
+                    self.critic_target.parameters(), self.critic.parameters(), strict=True
+                ):
+                    target.mul_(1.0 - cfg.tau).add_(online, alpha=cfg.tau)
         self.n_updates += 1
 
         return torch.stack(
             [
-                critic_loss,
+                critic_loss.detach(),
                 actor_loss.detach(),
                 alpha[0],
-                ent_coef_loss,
-                -log_prob_detached.mean(),
-                q.mean(),
+                ent_coef_loss.detach(),
+                -log_prob_pi.detach().mean(),
+                q.detach().mean(),
             ]
         )
 
     # ---- checkpoints ----------------------------------------------------------
     def state_dict(self, include_replay: bool = True) -> dict[str, Any]:
-        """Everything needed to resume: networks, optimizers, temperature, counters, replay."""
+        """Everything needed to resume: networks, optimizers, temperature, counters, replay.
+
+        Network and optimizer tensors are on :attr:`device`; the replay rows are on the CPU.
+        """
         state: dict[str, Any] = {
             "policy": self.policy.state_dict(),
             "critic": self.critic.state_dict(),
@@ -363,11 +391,14 @@ class SAC:
             "num_timesteps": self.num_timesteps,
             "n_updates": self.n_updates,
         }
+        if self.alpha_opt is not None:
+            state["alpha_opt"] = self.alpha_opt.state_dict()
         if include_replay:
             state["replay"] = self.replay.state_dict()
         return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output, saved on any device."""
         self.policy.load_state_dict(state["policy"])
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])
@@ -377,6 +408,8 @@ class SAC:
         # the source of the state is never mutated by this learner's steps.
         self.critic_opt.load_state_dict(copy.deepcopy(state["critic_opt"]))
         self.actor_opt.load_state_dict(copy.deepcopy(state["actor_opt"]))
+        if self.alpha_opt is not None:
+            self.alpha_opt.load_state_dict(copy.deepcopy(state["alpha_opt"]))
         self.num_timesteps = int(state["num_timesteps"])
         self.n_updates = int(state["n_updates"])
         if "replay" in state:

@@ -1,15 +1,12 @@
 """Optional C++ CPU kernels, compiled on first use by ``torch.utils.cpp_extension``.
 
-Three hot paths are slow in eager PyTorch: two are a few hundred small
-operations whose time goes to per-operation overhead rather than
-arithmetic, and one is memory-bound. Each is fused in C++ here:
+Two hot paths are a few hundred small torch operations when written in
+Python, and eager PyTorch spends most of their time in per-operation
+overhead rather than arithmetic. Each is one fused loop in C++ here:
 
 * ``chebyshev.cpp``: ``torch.ops.bpp.chebyshev_log_normalizer``, the float32
   evaluation of log N and its gradient (:mod:`bpp.normalizers.chebyshev_table`);
-* ``kent.cpp``: the Kent rejection sampler (:mod:`bpp.distributions.kent`);
-* ``ensemble_mlp.cpp``: SAC's critic ensemble, its squared-error loss with
-  the parameter gradients and its minimum with the input gradient, a block
-  of rows at a time (:class:`bpp.networks.EnsembleMLP`).
+* ``kent.cpp``: the Kent rejection sampler (:mod:`bpp.distributions.kent`).
 
 Each kernel is built the first time it is needed (a few seconds, cached under
 ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``; ``make
