@@ -226,8 +226,12 @@ def test_replay_ratio_matches_sb3_schedule_on_average():
 
 
 def test_replay_ratio_excludes_the_sb3_schedule_fields():
-    with pytest.raises(ValidationError, match="replay_ratio replaces"):
+    with pytest.raises(ValidationError, match=r"replay_ratio replaces.*gradient_steps=8"):
         SACConfig(replay_ratio=1.0, gradient_steps=8)
+    with pytest.raises(ValidationError, match="train_freq=2"):
+        SACConfig(replay_ratio=1.0, train_freq=2)
+    dumped = SACConfig(replay_ratio=0.25).model_dump()  # every field written out
+    assert SACConfig.model_validate(dumped).replay_ratio == 0.25
     with pytest.raises(ValidationError, match="replay_ratio"):
         SACConfig(replay_ratio=0.0)
     assert SACConfig(replay_ratio=0.5).replay_ratio == 0.5

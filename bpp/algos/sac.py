@@ -77,8 +77,9 @@ class SACConfig(BaseModel):
     replay_ratio: float | None = Field(
         None,
         gt=0,
-        description="Gradient steps per received transition; replaces train_freq and "
-        "gradient_steps when set. SB3's schedule is gradient_steps / (train_freq * n_envs).",
+        description="Gradient steps per received transition; when set it replaces train_freq "
+        "and gradient_steps (leave them at 1). SB3's schedule is on average "
+        "gradient_steps / (train_freq * n_envs).",
     )
     target_update_interval: int = Field(
         1, ge=1, description="Polyak-update the targets every this many gradient steps."
@@ -105,11 +106,13 @@ class SACConfig(BaseModel):
 
     @model_validator(mode="after")
     def _one_schedule(self) -> SACConfig:
-        both = {"train_freq", "gradient_steps"} & self.model_fields_set
-        if self.replay_ratio is not None and both:
+        # Defaults pass, so that a dumped config (every field written out) loads again.
+        changed = [f"{k}={getattr(self, k)}" for k in ("train_freq", "gradient_steps")
+                   if getattr(self, k) != 1]  # fmt: skip
+        if self.replay_ratio is not None and changed:
             raise ValueError(
-                f"replay_ratio replaces train_freq and gradient_steps; set either replay_ratio "
-                f"or {' and '.join(sorted(both))}, not both"
+                f"replay_ratio replaces train_freq and gradient_steps, which must stay 1 when it "
+                f"is set; got replay_ratio={self.replay_ratio} with {', '.join(changed)}"
             )
         return self
 
