@@ -343,7 +343,7 @@ def _open(data: Any, kind: Kind, limits: Limits) -> tuple[memoryview, int, int]:
             Reason.BAD_VERSION, f"schema version {version}, this receiver reads {SCHEMA_VERSION}"
         )
     if code != kind:
-        got = Kind(code).name.lower() if code in Kind._value2member_map_ else f"unknown {code}"
+        got = Kind(code).name.lower() if code in set(Kind) else f"unknown kind {code}"
         raise WireError(Reason.BAD_KIND, f"frame holds {got}, expected {kind.name.lower()}")
     if hlen > limits.max_header_bytes:
         raise WireError(
