@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import pathlib
 import queue
 import socket
 import subprocess
@@ -93,14 +94,21 @@ class Workload:
 
 
 def pickcube_obs_shape() -> tuple[int, ...]:
-    """The state observation shape of PickCube-v1, read from the env (CPU sim)."""
-    import envs
+    """The state observation shape of PickCube-v1, read from the env (CPU sim).
 
-    env = envs.make("PickCube-v1", action_mode="delta", seed=0)
-    try:
-        return tuple(env.observation_space.shape)
-    finally:
-        env.close()
+    In a subprocess from the repository root: there ``envs`` is the package,
+    not ``benchmarks/envs.py``, and SAPIEN stays out of the timed process.
+    """
+    code = (
+        "import envs; e = envs.make('PickCube-v1', action_mode='delta', seed=0); "
+        "print('obs_shape', *e.observation_space.shape); e.close()"
+    )
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True
+    )
+    line = next(x for x in out.stdout.splitlines() if x.startswith("obs_shape "))
+    return tuple(int(s) for s in line.split()[1:])
 
 
 def workloads(pickcube_obs: tuple[int, ...]) -> dict[str, Workload]:

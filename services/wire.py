@@ -129,7 +129,7 @@ class Reason(enum.StrEnum):
     MISSING_FIELD = "missing_field"  # a header field or an array absent
     UNEXPECTED_FIELD = "unexpected_field"  # a header field or array that does not belong
     WRONG_RUN = "wrong_run"  # another run's message
-    BAD_ACTOR_ID = "bad_actor_id"  # not a key segment, or not the key's sender
+    BAD_ACTOR_ID = "bad_actor_id"  # sender id (or source) not a key segment, or not the key's
     BAD_DTYPE = "bad_dtype"  # not the one dtype the array must have
     BAD_SIZE = "bad_size"  # byte count is not shape times item size
     BAD_SHAPE = "bad_shape"  # not the shape the receiver expects
@@ -147,9 +147,6 @@ class WireError(ValueError):
         self.reason = Reason(reason)
         self.detail = detail
         super().__init__(f"{self.reason}: {detail}")
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        return (type(self), (self.reason, self.detail))
 
 
 @dataclass(frozen=True)
@@ -265,7 +262,8 @@ def _align(n: int) -> int:
 
 
 def _check_id(what: str, value: str) -> None:
-    if not isinstance(value, str) or _ID.match(value) is None:
+    # fullmatch: with match, "$" would let a trailing newline through.
+    if not isinstance(value, str) or _ID.fullmatch(value) is None:
         raise WireError(Reason.BAD_ACTOR_ID, f"{what} {value!r} does not match {ACTOR_ID_PATTERN}")
 
 

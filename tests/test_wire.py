@@ -396,6 +396,7 @@ CASES: list[tuple[Reason, str, Callable[[], object]]] = [
     (Reason.BAD_ACTOR_ID, "slash", transitions(head(SAC_FRAME, actor_id="a/b"))),
     (Reason.BAD_ACTOR_ID, "wildcard", transitions(head(SAC_FRAME, actor_id="**"))),
     (Reason.BAD_ACTOR_ID, "empty", transitions(head(SAC_FRAME, actor_id=""))),
+    (Reason.BAD_ACTOR_ID, "newline", transitions(head(SAC_FRAME, actor_id=ACTOR + "\n"))),
     (Reason.BAD_ACTOR_ID, "not-the-key", transitions(SAC_FRAME, actor_id="run-1-actor1")),
     (Reason.BAD_ACTOR_ID, "episodes-key", episodes(EPISODES_FRAME, actor_id="x")),
     (Reason.BAD_ACTOR_ID, "metrics-source", metrics(METRICS_FRAME, source="actor3")),
