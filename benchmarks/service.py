@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import os
 import pathlib
 import queue
@@ -141,38 +142,57 @@ def workloads(pickcube_obs: tuple[int, ...]) -> dict[str, Workload]:
 
 
 # ---- ingest ------------------------------------------------------------------------------
-def bench_ingest(w: Workload, frames: int = 8) -> dict[str, float]:
-    """Seconds per batch of each ingest stage, and transitions/s of the whole, on one thread."""
+def bench_ingest(w: Workload, frames: int = 8, calls: int = 100, blocks: int = 30) -> dict:
+    """Seconds per batch of ingest (decode, then replay add) on one thread, and its split.
+
+    The two stages run back to back, as in the learner, each timed inside the
+    loop: timed alone, each would keep its own working set in cache and their
+    sum would understate the whole. Of ``blocks`` blocks of ``calls`` batches,
+    the fastest block counts. ``decode_alone`` and ``encode`` are
+    best-block times of the stage alone.
+    """
     torch.set_num_threads(1)
     # ReplayBuffer.add only reads the decoded (read-only) views; torch warns once about them.
     warnings.filterwarnings("ignore", "The given NumPy array is not writable")
     batches = [w.batch(seed) for seed in range(frames)]
     encoded = [encode_transitions(b, RUN) for b in batches]
     buffer = ReplayBuffer(w.capacity, w.spec.obs_shape, w.spec.action_dim)
-    decoded = [decode_transitions(f, RUN, w.spec, actor_id=ACTOR) for f in encoded]
     for i in range(w.capacity // (w.T * w.E) + 1):  # fill once: later writes overwrite
-        buffer.add(decoded[i % frames].as_flat())
-    cycle = {name: itertools.cycle(encoded) for name in ("decode", "total")}
-    batch_cycle = itertools.cycle(decoded)
-    raw_cycle = itertools.cycle(batches)
-
-    def total() -> None:
-        f = next(cycle["total"])
-        buffer.add(decode_transitions(f, RUN, w.spec, actor_id=ACTOR).as_flat())
-
-    t = best_block_times(
+        buffer.add(batches[i % frames].as_flat())
+    clock = time.perf_counter
+    best = {"total": math.inf, "decode": 0.0, "insert": 0.0}
+    source = itertools.cycle(encoded)
+    for _ in range(blocks):
+        decode = insert = 0.0
+        for _ in range(calls):
+            frame = next(source)
+            t0 = clock()
+            batch = decode_transitions(frame, RUN, w.spec, actor_id=ACTOR)
+            t1 = clock()
+            buffer.add(batch.as_flat())
+            t2 = clock()
+            decode += t1 - t0
+            insert += t2 - t1
+        if decode + insert < best["total"]:
+            best = {"total": decode + insert, "decode": decode, "insert": insert}
+    per_batch = {k: v / calls for k, v in best.items()}
+    frames_cycle, raw_cycle = itertools.cycle(encoded), itertools.cycle(batches)
+    alone = best_block_times(
         {
-            "decode": lambda: decode_transitions(
-                next(cycle["decode"]), RUN, w.spec, actor_id=ACTOR
+            "decode_alone": lambda: decode_transitions(
+                next(frames_cycle), RUN, w.spec, actor_id=ACTOR
             ),
-            "insert": lambda: buffer.add(next(batch_cycle).as_flat()),
-            "total": total,
             "encode": lambda: encode_transitions(next(raw_cycle), RUN),
         },
-        calls_per_block=100,
-        blocks=30,
+        calls_per_block=calls,
+        blocks=blocks,
     )
-    return {**t, "frame_bytes": float(len(encoded[0])), "rate": w.T * w.E / t["total"]}
+    return {
+        **per_batch,
+        **alone,
+        "frame_bytes": float(len(encoded[0])),
+        "rate": w.T * w.E / per_batch["total"],
+    }
 
 
 def ingest_rows(ws: Sequence[Workload]) -> list[list[str]]:
@@ -188,7 +208,8 @@ def ingest_rows(ws: Sequence[Workload]) -> list[list[str]]:
                 f"{r['insert'] * 1e6:.0f} ({r['insert'] / r['total']:.0%})",
                 f"{r['total'] * 1e6:.0f}",
                 f"{r['rate'] / 1e3:.0f}k",
-                f"{n / r['decode'] / 1e3:.0f}k",
+                f"{r['decode_alone'] * 1e6:.0f}",
+                f"{n / r['decode_alone'] / 1e3:.0f}k",
                 f"{r['encode'] * 1e6:.0f}",
             ]
         )
@@ -380,7 +401,8 @@ def ingest_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
         "replay add µs (share)",
         "total µs",
         "ingest transitions/s",
-        "decode alone /s",
+        "decode alone µs",
+        "decode alone transitions/s",
         "encode µs (actor)",
     ]
     return "### Learner ingest, one core\n\n" + table(header, ingest_rows(list(ws.values())))
