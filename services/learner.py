@@ -29,16 +29,26 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from bpp.algos import PPO, SAC
-from services.config import RunConfig
+from services.config import ConfigError, RunConfig
 from services.messages import TransitionBatch, Weights, to_flat
 from services.policy import build_head, ppo_state_independent
 
-__all__ = ["RECENT_EPISODES", "Learner"]
+__all__ = ["RECENT_EPISODES", "Learner", "resolve_device"]
 
 #: Finished episodes averaged in the ``episode_return_mean`` metric (as SB3's ep_rew_mean).
 RECENT_EPISODES = 100
+
+
+def resolve_device(name: str) -> torch.device:
+    """``learner.device``: 'auto' is CUDA where torch sees a GPU, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("learner.device is 'cuda' but torch sees no CUDA GPU")
+    return torch.device(name)
 
 
 class Learner:
@@ -48,7 +58,8 @@ class Learner:
         config: the run config (``algo`` picks SAC or PPO).
         obs_shape: shape of one observation, as actors send it.
         action_space: the env's action space (sizes and bounds of the head).
-        n_envs: PPO only: envs across all actors, so a rollout is ``n_steps * n_envs``.
+        n_envs: envs per actor: SAC's ``train_freq`` counts vector steps of one actor;
+            PPO's rollout is ``n_steps * n_envs`` samples.
 
     Network parameters are drawn from torch's global generator, which the
     caller seeds; the replay sampler and PPO's shuffler are seeded with
@@ -66,8 +77,12 @@ class Learner:
         self.obs_shape = tuple(int(s) for s in obs_shape)
         head = build_head(config.head, action_space)
         self.algo: SAC | PPO
+        self.device = resolve_device(config.learner.device)
         if config.algo == "sac":
-            self.algo = SAC(self.obs_shape, head, config.sac, seed=config.seed)
+            self.algo = SAC(
+                self.obs_shape, head, config.sac, n_envs=n_envs, seed=config.seed,
+                device=self.device,
+            )  # fmt: skip
         else:
             self.algo = PPO(
                 self.obs_shape,
@@ -76,6 +91,7 @@ class Learner:
                 n_envs=n_envs,
                 state_independent=ppo_state_independent(head),
                 seed=config.seed,
+                device=self.device,
             )
         self.transitions_received = 0
         self.recent_returns: deque[float] = deque(maxlen=RECENT_EPISODES)

@@ -173,17 +173,30 @@ def test_env_group_resets_finished_episodes_and_keeps_the_final_observation():
 
 # ---- learner ---------------------------------------------------------------------
 def test_sac_learner_follows_learning_starts_and_train_freq():
+    """SB3's schedule counts vector steps of one actor: with 4 envs, train_freq=1 and
+    gradient_steps=1 mean one gradient step per 4 transitions, as SB3 with 4 envs."""
     actor, learner = make_pair(tiny())
     learner.ingest(actor.collect(4))  # 16 transitions = learning_starts
     assert learner.train_step() is None and learner.version == 0
     actor.load_weights(learner.weights())
-    learner.ingest(actor.collect(1))  # 20 transitions: SB3 trains at 17, 18, 19, 20
+    learner.ingest(actor.collect(2))  # 2 vector steps beyond learning_starts: 2 updates
     metrics = learner.train_step()
-    assert metrics is not None and learner.version == 4
+    assert metrics is not None and learner.version == 2
     assert learner.train_step() is None
     m = learner.metrics()
-    assert m["replay_size"] == 20 and m["episodes"] == 20 and m["version"] == 4
+    assert m["replay_size"] == 24 and m["episodes"] == 24 and m["version"] == 2
     assert np.isfinite(m["train/critic_loss"])
+
+
+def test_sac_learner_holds_an_explicit_replay_ratio():
+    config = tiny()
+    config = config.model_copy(update={"sac": config.sac.model_copy(update={"replay_ratio": 1.0})})
+    actor, learner = make_pair(config)
+    learner.ingest(actor.collect(4))  # learning_starts
+    actor.load_weights(learner.weights())
+    learner.ingest(actor.collect(2))  # 8 transitions at one update each
+    assert learner.train_step() is not None and learner.version == 8
+    assert learner.train_step() is None
 
 
 def test_ppo_learner_trains_on_full_rollouts_and_drops_stale_ones():
