@@ -80,11 +80,21 @@ class HeadConfig(BaseModel):
         description="Bingham kinds only: 'exact' normaliser or the paper's 'mlp' approximation.",
     )
     gripper: bool = Field(True, description="Pose kinds only: include the gripper action.")
+    rsample_grad: Literal["unbiased", "pathwise"] = Field(
+        "unbiased",
+        description="Bingham kinds only: the SAC actor's gradient in the dispersions. "
+        "'unbiased' adds the score-function correction of reparameterised acceptance-rejection "
+        "(Naesseth et al. 2017); 'pathwise' is the proposal's pathwise gradient alone (biased).",
+    )
 
     @model_validator(mode="after")
     def _options_fit_kind(self) -> HeadConfig:
-        if "bpp" not in self.kind and (self.z_max != 500.0 or self.normalizer != "exact"):
-            raise ValueError(f"z_max and normalizer apply to Bingham kinds only, not {self.kind!r}")
+        if "bpp" not in self.kind and (
+            self.z_max != 500.0 or self.normalizer != "exact" or self.rsample_grad != "unbiased"
+        ):
+            raise ValueError(
+                f"z_max, normalizer and rsample_grad apply to Bingham kinds only, not {self.kind!r}"
+            )
         if self.kind not in _POSE_KINDS and not self.gripper:
             raise ValueError(f"gripper=false applies to pose kinds only, not {self.kind!r}")
         return self

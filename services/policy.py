@@ -45,7 +45,9 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
         )
     options: dict[str, object] = {}
     if config.is_bingham:
-        options.update(z_max=config.z_max, normalizer=config.normalizer)
+        options.update(
+            z_max=config.z_max, normalizer=config.normalizer, rsample_grad=config.rsample_grad
+        )
     if "pose" in config.kind:
         options["gripper"] = config.gripper
     return make_head(config.kind, action_dim=dim, **options)

@@ -53,7 +53,7 @@ from torch import Tensor, nn
 
 from bpp.algos.buffers import ReplayBuffer
 from bpp.algos.optim import adam_step, make_adam, subnormals_flushed
-from bpp.distributions.base import ActionDistribution, PolicyHead
+from bpp.distributions.base import ActionDistribution, PolicyHead, score_corrected_mean
 from bpp.networks import MLP, EnsembleMLP, NetworkConfig, make_encoder, set_grads
 
 
@@ -305,8 +305,10 @@ class SAC:
         obs, action = batch["obs"], batch["action"]
         reward, next_obs, terminated = batch["reward"], batch["next_obs"], batch["terminated"]
 
-        # 1. Reparameterised action of the current actor.
-        action_pi, log_prob_pi = self.policy.distribution(obs).rsample_with_log_prob()
+        # 1. Reparameterised action of the current actor, with its score (zero
+        # for Gaussians; a Bingham's acceptance-rejection correction).
+        dist_pi = self.policy.distribution(obs)
+        action_pi, log_prob_pi, score_pi = dist_pi.rsample_with_log_prob_and_score()
 
         # 2. Temperature, read before its own update.
         alpha = self.alpha
@@ -327,7 +329,7 @@ class SAC:
 
         # 5. Actor step against the updated critics; gradients for the actor only.
         q_pi = self.critic.min_q(obs, action_pi)
-        actor_loss = (alpha * log_prob_pi - q_pi).mean()
+        actor_loss = score_corrected_mean(alpha * log_prob_pi - q_pi, score_pi)
         set_grads(actor_loss, self.actor_params)
         if self.learn_alpha:
             # d/dlog_alpha of -mean(log_alpha * (log pi + H_target)).

@@ -12,6 +12,8 @@ import abc
 
 from torch import Tensor
 
+__all__ = ["ActionDistribution", "PolicyHead", "score_corrected_mean"]
+
 
 class ActionDistribution(abc.ABC):
     """A batch of action distributions. Every method is batched over dim 0.
@@ -45,6 +47,46 @@ class ActionDistribution(abc.ABC):
         """``(action, log_prob(action))`` with gradients; heads may fuse the two."""
         action = self.rsample()
         return action, self.log_prob(action)
+
+    def rsample_with_log_prob_and_score(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``(action, log_prob(action), score)``; the score is ``(B,)`` and zero in value.
+
+        Where ``rsample``'s gradient is exact (Gaussians) the score is a
+        constant zero. Where it is not (a Bingham head's dispersions, sampled
+        by acceptance-rejection), the score's gradient is the correction
+        that :func:`score_corrected_mean` turns into an unbiased gradient of
+        a per-sample loss.
+        """
+        action, log_prob = self.rsample_with_log_prob()
+        return action, log_prob, log_prob.new_zeros(log_prob.shape)
+
+
+def score_corrected_mean(loss: Tensor, score: Tensor) -> Tensor:
+    """``mean_b loss_b``, with a gradient that is unbiased through ``score``'s samples.
+
+    ``loss`` ``(B,)`` is a per-sample loss of actions drawn with ``score``
+    ``(B,)`` (:meth:`ActionDistribution.rsample_with_log_prob_and_score`).
+    Returns the surrogate ``mean_b [loss_b + (loss_b - c_b) score_b]`` with
+    ``(loss_b - c_b)`` detached, whose value is ``mean(loss)`` (the score is
+    zero) and whose gradient is the pathwise one plus the score-function
+    correction. The baseline ``c_b`` is the mean of the *other* rows' losses
+    (leave-one-out), so it is independent of row ``b``'s sample and the
+    correction stays unbiased; it removes the part of the loss common to the
+    batch, which only adds variance. A score without gradient (every
+    Gaussian head) gives plain ``loss.mean()``.
+    """
+    if loss.shape != score.shape or loss.dim() != 1:
+        raise ValueError(
+            f"loss and score must both have shape (B,), got {tuple(loss.shape)} "
+            f"and {tuple(score.shape)}"
+        )
+    if not score.requires_grad:
+        return loss.mean()
+    n = loss.shape[0]
+    centred = loss.detach()
+    if n > 1:
+        centred = (centred - centred.mean()) * (n / (n - 1))  # loss_b - mean of the others
+    return (loss + centred * score).mean()
 
 
 class PolicyHead(abc.ABC):

@@ -115,14 +115,32 @@ class Bingham(Distribution):
     Batch shape is the broadcast of ``M.shape[:-2]`` and ``z.shape[:-1]``;
     the event shape is ``(4,)``.
 
-    ``rsample`` is exactly reparameterised in ``M`` (``x = M w``). For ``z``
-    it uses the pathwise gradient of the angular central Gaussian envelope:
-    with the accepted standard-normal noise ``eps`` held fixed, ``w =
-    y/|y|``, ``y_i = eps_i / sqrt(1 + 2 lambda_i / b)``, ``lambda = -z``,
-    and ``b`` treated as a constant. This is the paper's estimator; it is not
-    the exact Bingham reparameterisation gradient (the accept step depends on
-    ``z`` too), but it has the right sign: larger ``|z_i|`` pulls samples
-    toward the ``m_i``-orthogonal subspace.
+    Gradients of samples. ``rsample`` is exactly reparameterised in ``M``
+    (``x = M w``). For ``z`` it rebuilds ``w`` from the accepted standard
+    normals ``eps`` of Kent's sampler, ``w = y/|y|``, ``y_i = eps_i / sqrt(1 -
+    2 z_i / b)`` (``b`` held constant), and differentiates that: the pathwise
+    gradient of the angular central Gaussian proposal. Alone it is biased,
+    because which proposal is accepted depends on ``z`` too.
+    :meth:`rsample_with_score` also returns the score that removes the bias
+    (Naesseth et al. 2017, reparameterisation through acceptance-rejection):
+    for any per-sample objective ``f``,
+
+    .. math::
+
+        \nabla_z E[f(x)] = E[\nabla_z f(x)]
+            + E[(f(x) - c)\, \nabla_z \log(q(w) / r(w))],
+
+    where ``x`` and ``w`` are differentiated along ``w(eps, z)``, ``q`` is
+    the Bingham and ``r`` the proposal density in the eigenbasis
+    (:func:`~bpp.distributions.kent.log_density_ratio`) and ``c`` is any
+    baseline independent of the sample. ``M`` needs no correction: ``q`` and
+    ``r`` do not depend on it. :func:`~bpp.distributions.base.score_corrected_mean`
+    forms the surrogate loss.
+
+    ``validate_args=False`` skips every check, and with it every host
+    synchronisation (the policy heads build their distributions so); a
+    distribution from :meth:`from_vector` then also evaluates ``log N``
+    without one.
     """
 
     arg_constraints = {}  # noqa: RUF012 -- validated by hand below, with clearer messages
@@ -150,6 +168,8 @@ class Bingham(Distribution):
         self.M = M.expand(*batch_shape, 4, 4)
         self.z = z.expand(*batch_shape, 3)
         self.normalizer = _resolve_normalizer(normalizer)
+        # A known bound on |z| (from_vector's cap) lets log N skip its range check.
+        self._z_bound: float | None = None
         self._log_normalizer: Tensor | None = None
         self._second_moments: Tensor | None = None
         super().__init__(batch_shape, torch.Size([4]), validate_args=False)
@@ -186,10 +206,13 @@ class Bingham(Distribution):
         normalizer: str | Normalizer = "exact",
     ) -> Bingham:
         """Build from the paper's 19-vector (see :func:`vector_to_parameters`)."""
-        if not bool(torch.isfinite(v).all()):
+        validate = Distribution._validate_args if validate_args is None else bool(validate_args)
+        if validate and not bool(torch.isfinite(v).all()):
             raise ValueError("the 19-vector contains NaN or infinite values")
         M, z = vector_to_parameters(v, z_max)
-        return cls(M, z, validate_args=validate_args, normalizer=normalizer)
+        dist = cls(M, z, validate_args=validate, normalizer=normalizer)
+        dist._z_bound = float(z_max)
+        return dist
 
     # ------------------------------------------------------------------ moments
     @property
@@ -197,18 +220,29 @@ class Bingham(Distribution):
         """``log N(z)``, shape ``batch_shape``."""
         if self._log_normalizer is None:
             if isinstance(self.normalizer, ExactNormalizer):
-                # One exact evaluation gives both; keep the moments for the entropy.
-                self._log_normalizer, self._second_moments = log_normalizer_and_moments(self.z)
+                self._exact_moments()
             else:
                 self._log_normalizer = self.normalizer.log_normalizer(self.z)
         return self._log_normalizer
+
+    def _exact_moments(self) -> None:
+        # One exact evaluation gives both; keep the moments for the entropy.
+        self._log_normalizer, self._second_moments = log_normalizer_and_moments(
+            self.z, bound=self._z_bound
+        )
+
+    def _exact_log_normalizer(self) -> Tensor:
+        """The exact ``log N``, whatever the normaliser (the sampler's distribution's)."""
+        if isinstance(self.normalizer, ExactNormalizer):
+            return self.log_normalizer
+        return log_normalizer_and_moments(self.z, bound=self._z_bound)[0]
 
     @property
     def second_moments(self) -> Tensor:
         """``E[(m_i . x)^2]``, ``i = 1..3``, shape ``batch_shape + (3,)``; equals ``d log N/dz``."""
         if self._second_moments is None:
             if isinstance(self.normalizer, ExactNormalizer):
-                self._log_normalizer, self._second_moments = log_normalizer_and_moments(self.z)
+                self._exact_moments()
             else:
                 z = self.z if self.z.requires_grad else self.z.detach().requires_grad_(True)
                 with torch.enable_grad():
@@ -262,37 +296,65 @@ class Bingham(Distribution):
             return kent.acceptance_rate(z, ExactNormalizer().log_normalizer(z), self.envelope_b)
 
     def rsample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
-        """Samples ``sample_shape + batch_shape + (4,)``; see the class docstring for gradients."""
-        return self._rsample(sample_shape)[0]
+        """Samples ``sample_shape + batch_shape + (4,)`` with the pathwise gradient (class doc)."""
+        return self._rsample(sample_shape, score=False)[0]
+
+    def rsample_with_score(
+        self, sample_shape: torch.Size | tuple[int, ...] = ()
+    ) -> tuple[Tensor, Tensor]:
+        """Samples as :meth:`rsample` and their score, ``sample_shape + batch_shape``.
+
+        The score is ``s - s.detach()`` with ``s = log(q(w) / r(w))`` of each
+        accepted proposal: zero in value, its gradient that of ``s`` in ``z``
+        (along ``w(eps, z)``). Adding ``(f - c).detach() * score`` to a
+        per-sample objective ``f`` makes the gradient of its mean unbiased
+        (class docstring). The score uses the exact ``log N`` whatever the
+        normaliser: the sampler is exact, so its distribution's is the one
+        that counts.
+        """
+        x, _, score = self._rsample(sample_shape, score=True)
+        return x, score
 
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
         """Samples without gradient, ``sample_shape + batch_shape + (4,)``."""
         with torch.no_grad():
-            return self._rsample(sample_shape)[0]
+            return self._rsample(sample_shape, score=False)[0]
 
     def sample_with_proposal_counts(
         self, sample_shape: torch.Size | tuple[int, ...] = ()
     ) -> tuple[Tensor, Tensor]:
         """Samples (no gradient) and how many Kent proposals each one took (``>= 1``)."""
         with torch.no_grad():
-            return self._rsample(sample_shape)
+            x, proposals, _ = self._rsample(sample_shape, score=False)
+            return x, proposals
 
-    def _rsample(self, sample_shape: torch.Size | tuple[int, ...]) -> tuple[Tensor, Tensor]:
+    def _rsample(
+        self, sample_shape: torch.Size | tuple[int, ...], score: bool
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(x, proposal counts, score)``; the score is zeros unless asked for and needed."""
         shape = self._extended_shape(sample_shape)
         z = self.z.expand(*shape[:-1], 3).reshape(-1, 3)
         b = self.envelope_b.clamp(min=1e-6, max=4.0).to(z.dtype).expand(shape[:-1]).reshape(-1)
         M = self.M.expand(*shape[:-1], 4, 4).reshape(-1, 4, 4)
         x, eps, proposals = kent.sample(z.detach(), b, M.detach())
+        log_ratio = None
         if torch.is_grad_enabled() and (z.requires_grad or M.requires_grad):
             # Rebuild x = M w from the accepted noise, differentiably (class docstring).
-            x = kent.rotate(M, kent.propose_directions(eps, z, b))
-        return x.reshape(shape), proposals.reshape(shape[:-1])
+            w = kent.propose_directions(eps, z, b)
+            x = kent.rotate(M, w)
+            if score and z.requires_grad:
+                log_n = self._exact_log_normalizer().expand(shape[:-1]).reshape(-1)
+                log_ratio = kent.log_density_ratio(w, z, b, log_n)
+        out = log_ratio - log_ratio.detach() if log_ratio is not None else z.new_zeros(z.shape[0])
+        return x.reshape(shape), proposals.reshape(shape[:-1]), out.reshape(shape[:-1])
 
     def expand(self, batch_shape: torch.Size | tuple[int, ...], _instance=None) -> Bingham:
         batch_shape = torch.Size(batch_shape)
-        return Bingham(
+        new = Bingham(
             self.M.expand(*batch_shape, 4, 4),
             self.z.expand(*batch_shape, 3),
             validate_args=False,
             normalizer=self.normalizer,
         )
+        new._z_bound = self._z_bound
+        return new

@@ -62,6 +62,7 @@ def make_head(
     gripper: bool = True,
     z_max: float = 500.0,
     normalizer: str = "exact",
+    rsample_grad: str = "unbiased",
 ) -> PolicyHead:
     """Build the policy head called ``kind`` (see the module table).
 
@@ -72,7 +73,8 @@ def make_head(
         low, high: action bounds, only for ``gaussian`` (optional) and
             ``tanh_gaussian`` (required).
         gripper: pose kinds only: include the gripper part.
-        z_max, normalizer: Bingham kinds only (see :class:`BinghamRotationHead`).
+        z_max, normalizer, rsample_grad: Bingham kinds only (see
+            :class:`BinghamRotationHead`).
 
     Raises:
         ValueError: an unknown kind (the message lists the allowed ones), an
@@ -87,8 +89,12 @@ def make_head(
         )
     if kind not in _POSE_KINDS and not gripper:
         raise ValueError(f"gripper=False only applies to pose kinds, not {kind!r}")
-    if kind not in _BINGHAM_KINDS and (z_max != 500.0 or normalizer != "exact"):
-        raise ValueError(f"z_max and normalizer only apply to Bingham kinds, not {kind!r}")
+    if kind not in _BINGHAM_KINDS and (
+        z_max != 500.0 or normalizer != "exact" or rsample_grad != "unbiased"
+    ):
+        raise ValueError(
+            f"z_max, normalizer and rsample_grad only apply to Bingham kinds, not {kind!r}"
+        )
 
     head: PolicyHead
     if kind in _BOX_KINDS:
@@ -103,14 +109,18 @@ def make_head(
         return head
 
     if kind == "bpp_rotation":
-        head = BinghamRotationHead(z_max=z_max, normalizer=normalizer)
+        head = BinghamRotationHead(z_max=z_max, normalizer=normalizer, rsample_grad=rsample_grad)
     elif kind == "gpp_rotation":
         head = GPPRotationHead()
     elif kind == "gpp_rotation_tanh":
         head = TanhGPPRotationHead()
     elif kind in ("bpp_pose", "bpp_pose_tanh"):
         head = BPPPoseHead(
-            squash=kind == "bpp_pose_tanh", gripper=gripper, z_max=z_max, normalizer=normalizer
+            squash=kind == "bpp_pose_tanh",
+            gripper=gripper,
+            z_max=z_max,
+            normalizer=normalizer,
+            rsample_grad=rsample_grad,
         )
     else:
         head = GPPPoseHead(squash=kind == "gpp_pose_tanh", gripper=gripper)

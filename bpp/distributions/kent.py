@@ -33,9 +33,13 @@ from torch import Tensor
 from bpp import kernels
 
 LOG_SURFACE_AREA = math.log(2.0 * math.pi**2)
-#: Proposal rounds before the sampler gives up with an error (the last ones
-#: propose 64 per row, so a valid envelope never gets near this).
+#: Proposal rounds before the sampler gives up with an error (over 2400
+#: proposals per row by then, so a valid envelope never gets near this).
 MAX_ROUNDS = 40
+#: Proposals per row in the torch sampler's first round (all rows at once,
+#: no host synchronisation) and per pending row in each later round.
+FIRST_ROUND = 16
+LATER_ROUNDS = 64
 
 
 def native_available(*tensors: Tensor) -> bool:
@@ -101,6 +105,29 @@ def propose_directions(eps: Tensor, z: Tensor, b: Tensor) -> Tensor:
     return y * torch.rsqrt((y * y).sum(0))
 
 
+def log_density_ratio(w: Tensor, z: Tensor, b: Tensor, log_normalizer: Tensor) -> Tensor:
+    """``log q(w) - log r(w)``, the Bingham over the ACG proposal density, ``(n,)``.
+
+    ``w`` is component-first ``(4, n)`` in the eigenbasis, ``z`` ``(n, 3)``,
+    ``b`` ``(n,)`` and ``log_normalizer`` ``log N(z)`` ``(n,)``. With
+    ``Omega = diag(1 - 2 z / b, 1)``, ``q(w) = exp(sum_i z_i w_i^2) / N(z)``
+    and ``r(w) = |Omega|^{1/2} (w^T Omega w)^{-2} / (2 pi^2)``; on the sphere
+    ``w^T Omega w = 1 - (2/b) sum_i z_i w_i^2``. Differentiable in ``w``,
+    ``z`` and ``log_normalizer``: its gradient along the reparameterised
+    ``w(eps, z)`` is the score that makes ``Bingham.rsample_with_score``
+    unbiased (Naesseth et al. 2017).
+    """
+    zq = (z.T * w[:3] * w[:3]).sum(0)
+    b = b.detach()
+    return (
+        zq
+        + 2.0 * torch.log1p(-2.0 * zq / b)
+        - 0.5 * torch.log1p(-2.0 * z / b[:, None]).sum(-1)
+        - log_normalizer
+        + LOG_SURFACE_AREA
+    )
+
+
 def rotate(M: Tensor, w: Tensor) -> Tensor:
     """``x = M w`` for ``M`` ``(n, 4, 4)`` and component-first ``w`` ``(4, n)``: ``(n, 4)``."""
     # Four scaled columns: cheaper than a batch of 4x4 matvecs.
@@ -142,15 +169,18 @@ def sample_standard_normals(
     """Accepted proposal noises ``eps`` ``(4, n)`` and proposal counts ``(n,)``.
 
     ``z`` is ``(n, 3)`` and ``b`` is ``(n,)``; one accepted sample is drawn
-    per row. Rows still pending after a round get four times as many i.i.d.
-    proposals in the next (1, 4, 16, 64, 64, ...), and the first accepted one is
-    kept, which is the same as proposing one at a time. With an acceptance
-    rate of at least 0.447 a batch finishes in a few rounds. After
-    :data:`MAX_ROUNDS` rounds a ``RuntimeError`` names the offending
-    dispersions.
+    per row. The first round gives every row :data:`FIRST_ROUND` i.i.d.
+    proposals at once and keeps the first accepted one, with masks and fixed
+    shapes, so that it runs without a host synchronisation on any device.
+    With an acceptance rate of at least 0.447 a row is left pending with
+    probability below 1e-4, and one check (the only synchronisation) finds
+    out. Rows still pending then get 64 proposals per round, compacted, up to
+    :data:`MAX_ROUNDS` rounds in all; keeping the first accepted proposal of
+    each row's own sequence is the same as proposing one at a time, so the
+    samples are exact. After :data:`MAX_ROUNDS` rounds a ``RuntimeError``
+    names the offending dispersions.
     """
     with torch.no_grad():
-        n = z.shape[0]
         # Per-row constants, component-first so that one gather compacts them:
         # rows 0-2 lambda_i, 3-5 1/(1 + 2 lambda_i / b), 6 2/b, 7 -log M*(b).
         lam = -z.T
@@ -164,8 +194,13 @@ def sample_standard_normals(
             ]
         )
 
-        def propose(rows: Tensor, per_row: int) -> tuple[Tensor, Tensor]:
-            """``per_row`` proposals for each column of ``rows``, and which are accepted."""
+        def propose(rows: Tensor, per_row: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+            """``per_row`` proposals for each column of ``rows``: the first accepted one.
+
+            Returns the proposals ``(4, m, per_row)``, whether any was accepted
+            ``(m,)``, the index of the first accepted one ``(m,)`` (0 where
+            none was) and its noise ``(4, m)``.
+            """
             m = rows.shape[1]
             e = torch.randn(4, m, per_row, dtype=z.dtype, device=z.device, generator=generator)
             e2 = e * e
@@ -174,34 +209,31 @@ def sample_standard_normals(
             # log of f*(w) / (M* g*(w)) = -w^T A w + 2 log(w^T Omega w) - log M*.
             log_accept = 2.0 * torch.log1p(quad_a * rows[6, :, None]) - quad_a + rows[7, :, None]
             u = torch.rand(m, per_row, dtype=z.dtype, device=z.device, generator=generator)
-            return e, torch.log(u) < log_accept
+            accepted = torch.log(u) < log_accept
+            # argmax returns the first maximal index: the first accepted proposal.
+            first = accepted.to(torch.uint8).argmax(-1)
+            chosen = e.gather(2, first.expand(4, m)[..., None])[..., 0]
+            return accepted.any(-1), first, chosen
 
-        # Round 1, one proposal per row, kept in place: rejected rows are
-        # overwritten by later rounds, so only they need any bookkeeping.
-        e, accepted = propose(rows, 1)
-        eps = e.view(4, n)
-        proposals = torch.ones(n, dtype=torch.long, device=z.device)
-        pending = (~accepted[:, 0]).nonzero()[:, 0]
+        done, first, eps = propose(rows, FIRST_ROUND)
+        proposals = torch.where(done, first + 1, FIRST_ROUND)
+        if bool(done.all()):
+            return eps, proposals
+        pending = (~done).nonzero()[:, 0]
         rows = rows[:, pending]
-        per_row = 4
         for _ in range(MAX_ROUNDS - 1):
-            if pending.numel() == 0:
-                break
-            e, accepted = propose(rows, per_row)
-            done = accepted.any(-1)
+            done, first, chosen = propose(rows, LATER_ROUNDS)
             hit = done.nonzero()[:, 0]
-            first = accepted[hit].to(torch.uint8).argmax(-1)
-            eps[:, pending[hit]] = e[:, hit, first]
-            proposals[pending[hit]] += first + 1
+            eps[:, pending[hit]] = chosen[:, hit]
+            proposals[pending[hit]] += first[hit] + 1
             miss = (~done).nonzero()[:, 0]
             pending = pending[miss]
-            proposals[pending] += per_row
+            proposals[pending] += LATER_ROUNDS
             rows = rows[:, miss]
-            per_row = min(4 * per_row, 64)
-        if pending.numel() > 0:
-            bad = z[pending[:3]].tolist()
-            raise RuntimeError(
-                f"Bingham sampler: {pending.numel()} rows had no accepted proposal after "
-                f"{MAX_ROUNDS} rounds (first dispersions: {bad}); the envelope bound failed"
-            )
-        return eps, proposals
+            if pending.numel() == 0:
+                return eps, proposals
+        bad = z[pending[:3]].tolist()
+        raise RuntimeError(
+            f"Bingham sampler: {pending.numel()} rows had no accepted proposal after "
+            f"{MAX_ROUNDS} rounds (first dispersions: {bad}); the envelope bound failed"
+        )

@@ -42,6 +42,7 @@ an 11 degree standard deviation of the rotation angle about each axis
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -60,6 +61,7 @@ __all__ = [
     "GRIPPER",
     "POSE_ACTION_DIM",
     "QUATERNION",
+    "RSAMPLE_GRADS",
     "TRANSLATION",
     "BPPPoseHead",
     "BinghamRotation",
@@ -78,6 +80,9 @@ GRIPPER = slice(7, 8)
 POSE_ACTION_DIM = 8
 #: Size of the paper's Bingham parameter vector.
 BINGHAM_PARAMS = 19
+#: The Bingham heads' estimators of the rsample gradient in z (see :class:`BinghamRotation`).
+RSAMPLE_GRADS = ("unbiased", "pathwise")
+RsampleGrad = Literal["unbiased", "pathwise"]
 
 
 def bingham_target_entropy() -> float:
@@ -93,16 +98,30 @@ class BinghamRotation(ActionDistribution):
 
     Samples are not sign-canonicalised: ``log_prob(q) == log_prob(-q)``, and the
     environment treats ``q`` and ``-q`` as the same rotation.
+
+    ``rsample_grad`` picks the gradient in the dispersions:
+    ``"unbiased"`` (default) returns the score of
+    :meth:`Bingham.rsample_with_score` from :meth:`rsample_with_log_prob_and_score`,
+    ``"pathwise"`` a zero score, which leaves the proposal's pathwise
+    gradient alone (the original paper's estimator; biased).
     """
 
-    def __init__(self, bingham: Bingham) -> None:
+    def __init__(self, bingham: Bingham, rsample_grad: RsampleGrad = "unbiased") -> None:
+        _check_rsample_grad(rsample_grad)
         self.bingham = bingham
+        self.rsample_grad = rsample_grad
 
     def sample(self) -> Tensor:
         return self.bingham.sample()
 
     def rsample(self) -> Tensor:
         return self.bingham.rsample()
+
+    def rsample_with_log_prob_and_score(self) -> tuple[Tensor, Tensor, Tensor]:
+        if self.rsample_grad == "pathwise":
+            return super().rsample_with_log_prob_and_score()
+        action, score = self.bingham.rsample_with_score()
+        return action, self.log_prob(action), score
 
     def log_prob(self, action: Tensor) -> Tensor:
         if action.shape[-1:] != (4,):
@@ -119,6 +138,13 @@ class BinghamRotation(ActionDistribution):
         return self.bingham.mode
 
 
+def _check_rsample_grad(rsample_grad: str) -> None:
+    if rsample_grad not in RSAMPLE_GRADS:
+        raise ValueError(
+            f"rsample_grad must be one of {', '.join(RSAMPLE_GRADS)}, got {rsample_grad!r}"
+        )
+
+
 class BinghamRotationHead(PolicyHead):
     """BPP for rotations: the paper's 19-vector -> :class:`BinghamRotation`.
 
@@ -126,6 +152,12 @@ class BinghamRotationHead(PolicyHead):
         z_max: cap on the dispersions' magnitude (DESIGN.md; the paper's 500).
         normalizer: ``"exact"`` (default) or ``"mlp"`` (the paper's learned
             approximation, for ablations).
+        rsample_grad: ``"unbiased"`` (default) or ``"pathwise"``; see
+            :class:`BinghamRotation`.
+
+    The distributions are built without argument validation (and so without
+    host synchronisation): their parameters are valid by construction, and
+    the 19-vector's finiteness is the network's business.
 
     SAC target entropy: :func:`bingham_target_entropy`.
     """
@@ -133,11 +165,18 @@ class BinghamRotationHead(PolicyHead):
     n_params = BINGHAM_PARAMS
     action_dim = 4
 
-    def __init__(self, z_max: float = 500.0, normalizer: str = "exact") -> None:
+    def __init__(
+        self,
+        z_max: float = 500.0,
+        normalizer: str = "exact",
+        rsample_grad: RsampleGrad = "unbiased",
+    ) -> None:
         if not (isinstance(z_max, int | float) and math.isfinite(z_max) and z_max > 0):
             raise ValueError(f"z_max must be a positive finite number, got {z_max!r}")
+        _check_rsample_grad(rsample_grad)
         self.z_max = float(z_max)
         self.normalizer = normalizer
+        self.rsample_grad = rsample_grad
 
     def distribution(self, params: Tensor) -> BinghamRotation:
         if params.dim() < 1 or params.shape[-1] != BINGHAM_PARAMS:
@@ -145,9 +184,10 @@ class BinghamRotationHead(PolicyHead):
                 f"BinghamRotationHead expects params with last dimension {BINGHAM_PARAMS} "
                 f"(the paper's 19-vector), got shape {tuple(params.shape)}"
             )
-        return BinghamRotation(
-            Bingham.from_vector(params, z_max=self.z_max, normalizer=self.normalizer)
+        bingham = Bingham.from_vector(
+            params, z_max=self.z_max, validate_args=False, normalizer=self.normalizer
         )
+        return BinghamRotation(bingham, self.rsample_grad)
 
     def default_target_entropy(self) -> float:
         return bingham_target_entropy()
@@ -192,6 +232,13 @@ class PoseDistribution(ActionDistribution):
         pairs = [d.rsample_with_log_prob() for d, _ in self._parts()]
         action = torch.cat([a for a, _ in pairs], dim=-1)
         return action, torch.stack([lp for _, lp in pairs]).sum(0)
+
+    def rsample_with_log_prob_and_score(self) -> tuple[Tensor, Tensor, Tensor]:
+        # The joint density factorises, so the joint score is the sum of the parts'.
+        triples = [d.rsample_with_log_prob_and_score() for d, _ in self._parts()]
+        action = torch.cat([a for a, _, _ in triples], dim=-1)
+        log_prob = torch.stack([lp for _, lp, _ in triples]).sum(0)
+        return action, log_prob, torch.stack([s for _, _, s in triples]).sum(0)
 
     def log_prob(self, action: Tensor) -> Tensor:
         if action.shape[-1:] != (self.action_dim,):
@@ -276,7 +323,7 @@ class BPPPoseHead(PoseHead):
         squash: tanh-squash translation and gripper onto ``(-1, 1)`` (SAC, as
             ManiSkill's normalised ``pd_ee_delta_pose`` actions); ``False`` for PPO.
         gripper: include the gripper part (``False``: 25 params, 7-D actions).
-        z_max, normalizer: as :class:`BinghamRotationHead`.
+        z_max, normalizer, rsample_grad: as :class:`BinghamRotationHead`.
 
     SAC target entropy: ``bingham_target_entropy() - 3 - 1 ~ -6.10`` with a gripper.
     """
@@ -287,9 +334,10 @@ class BPPPoseHead(PoseHead):
         gripper: bool = True,
         z_max: float = 500.0,
         normalizer: str = "exact",
+        rsample_grad: RsampleGrad = "unbiased",
     ) -> None:
         super().__init__(
-            BinghamRotationHead(z_max=z_max, normalizer=normalizer),
+            BinghamRotationHead(z_max=z_max, normalizer=normalizer, rsample_grad=rsample_grad),
             _gaussian_part(3, squash),
             _gaussian_part(1, squash) if gripper else None,
         )

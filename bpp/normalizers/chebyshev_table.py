@@ -90,6 +90,15 @@ class ChebyshevTable:
         self.core32 = self.core64.float()
         self.core = core.contiguous()
         self.native = (terms, rank) == (TERMS, RANK) and kernels.load("chebyshev")
+        # The torch path's constants, copied once to each device that asks.
+        self._constants: dict[torch.device, tuple[Tensor, ...]] = {}
+
+    def _on(self, device: torch.device) -> tuple[Tensor, ...]:
+        """``(degrees, factors, core64, core32, shift)`` on ``device``."""
+        if device not in self._constants:
+            tensors = (self.degrees, self.factors, self.core64, self.core32, self.shift)
+            self._constants[device] = tuple(t.to(device) for t in tensors)
+        return self._constants[device]
 
     @staticmethod
     def covers(z: Tensor) -> Tensor:
@@ -99,11 +108,12 @@ class ChebyshevTable:
     def __call__(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """log N and its gradient, ``(B,)`` and ``(B, 3)`` in float32, for ``z`` ``(B, 3)``.
 
-        ``z`` is float32 inside the covered range. Evaluated by the fused C++
-        kernel (:mod:`bpp.kernels`) where it is available, else by
-        :meth:`evaluate_torch`; both accumulate in float64.
+        ``z`` is float32 inside the covered range, on any device. A CPU ``z``
+        is evaluated by the fused C++ kernel (:mod:`bpp.kernels`) where it is
+        available, anything else by :meth:`evaluate_torch`; both accumulate
+        in float64.
         """
-        if self.native:
+        if self.native and z.is_cpu:
             return torch.ops.bpp.chebyshev_log_normalizer(
                 z.contiguous(), self.factors, self.core, self.scale, float(self.shift), KAPPA
             )
@@ -113,18 +123,20 @@ class ChebyshevTable:
     def evaluate_torch(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """The same in torch operations: log N ``(B,)`` in float64, gradient in float32.
 
-        ``z`` is ``(B, 3)`` inside the covered range. The value is contracted
+        ``z`` is ``(B, 3)`` inside the covered range, on any device (no host
+        synchronisation). The value is contracted
         in float64: the leading core entries are O(1), and float32 there would
         lose about 1e-5 in log N. The gradient needs only float32's relative
         accuracy.
         """
         batch, rank = z.shape[0], self.rank
-        x = torch.add(self.shift, torch.log1p(z.double().mul_(-1.0 / KAPPA)), alpha=self.scale)
-        cheb = torch.cos(torch.acos(x)[..., None] * self.degrees)  # T_k(x): (B, 3, K)
-        a_da = cheb @ self.factors  # (B, 3, 2R): a and da/dx per axis
+        degrees, factors, core64, core32, shift = self._on(z.device)
+        x = torch.add(shift, torch.log1p(z.double().mul_(-1.0 / KAPPA)), alpha=self.scale)
+        cheb = torch.cos(torch.acos(x)[..., None] * degrees)  # T_k(x): (B, 3, K)
+        a_da = cheb @ factors  # (B, 3, 2R): a and da/dx per axis
         a = a_da[..., :rank]
         value = (
-            (a[:, 0, :, None] * a[:, 1, None, :]).view(batch, rank * rank) * (a[:, 2] @ self.core64)
+            (a[:, 0, :, None] * a[:, 1, None, :]).view(batch, rank * rank) * (a[:, 2] @ core64)
         ).sum(-1)
         a32 = a.float()
         # For axis i, the outer product of the other two axes' a: (B, 3, R*R);
@@ -132,7 +144,7 @@ class ChebyshevTable:
         left = torch.stack([a32[:, 1], a32[:, 0], a32[:, 0]], dim=1)
         right = torch.stack([a32[:, 2], a32[:, 2], a32[:, 1]], dim=1)
         pair = (left[..., :, None] * right[..., None, :]).view(batch, 3, -1)
-        grad = (pair * (a_da[..., rank:].float() @ self.core32)).sum(-1)
+        grad = (pair * (a_da[..., rank:].float() @ core32)).sum(-1)
         return value, grad.div_(z.float() - KAPPA)
 
 

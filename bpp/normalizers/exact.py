@@ -8,11 +8,12 @@ Two evaluation paths, both accurate to their dtype:
 
 * float64 (and any dtype other than float32): the z-adapted quadrature of
   :mod:`bpp.normalizers.quadrature`, about 1e-11 in log N.
-* float32 on the CPU: the Tucker-compressed Chebyshev series of
+* float32, on any device: the Tucker-compressed Chebyshev series of
   :mod:`bpp.normalizers.chebyshev_table` (at most about 3e-7 in log N,
-  float32's own rounding of values up to ~10), evaluated by one fused C++
-  kernel (:mod:`bpp.kernels`) where it builds and by torch operations
-  otherwise, with rows outside ``[-1000, 0]^3`` sent to the quadrature.
+  float32's own rounding of values up to ~10), evaluated on the CPU by one
+  fused C++ kernel (:mod:`bpp.kernels`) where it builds and by torch
+  operations otherwise (and on other devices), with rows outside
+  ``[-1000, 0]^3`` sent to the quadrature.
 
 Derivatives: ``d log N / dz_i = E[x_i^2]`` (the second moments) comes out of
 the same pass, so a backward costs one multiply. Second derivatives (needed
@@ -40,13 +41,19 @@ from bpp.normalizers.chebyshev_table import Z_MAX, chebyshev_table
 __all__ = ["ExactNormalizer", "log_normalizer", "log_normalizer_and_moments", "second_moments"]
 
 
-def _check(z: Tensor) -> tuple[float, float]:
-    """Validate ``z`` and return its smallest and largest entries."""
+def _check(z: Tensor, bound: float | None) -> None:
+    """Validate the shape and dtype of ``z`` and the ``bound`` (no host synchronisation)."""
     if z.shape[-1:] != (3,):
         raise ValueError(f"z must have shape (..., 3), got {tuple(z.shape)}")
     if not z.is_floating_point():
         raise ValueError(f"z must be a floating-point tensor, got {z.dtype}")
-    lo, hi = (float(v) for v in torch.aminmax(z.detach()))
+    if bound is not None and not (isinstance(bound, int | float) and 0.0 <= bound < math.inf):
+        raise ValueError(f"bound must be a finite number >= 0 or None, got {bound!r}")
+
+
+def _extremes(z: Tensor) -> tuple[float, float]:
+    """The smallest and largest entries of ``z`` (one host synchronisation); NaN/inf raise."""
+    lo, hi = torch.stack(list(torch.aminmax(z))).tolist()
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError("z contains NaN or infinite values")
     return lo, hi
@@ -58,20 +65,27 @@ def _quadrature(z: Tensor, hessian: bool) -> tuple[Tensor, Tensor, Tensor | None
 
 
 @torch.no_grad()
-def _value_and_grad(z: Tensor, lo: float, hi: float) -> tuple[Tensor, Tensor]:
+def _value_and_grad(z: Tensor, bound: float | None) -> tuple[Tensor, Tensor]:
     """log N ``(B,)`` and ``d log N/dz`` ``(B, 3)`` for flat ``z`` ``(B, 3)``, in ``z.dtype``.
 
-    ``lo`` and ``hi`` are ``z``'s extremes (from :func:`_check`).
+    ``bound`` as in :func:`log_normalizer`: given, ``z`` is not checked, and a
+    float32 ``z`` within the table's range needs no host synchronisation.
     """
-    if z.dtype != torch.float32 or z.device.type != "cpu":
+    if bound is None:
+        lo, hi = _extremes(z)
+    if z.dtype != torch.float32:
         log_n, grad, _ = _quadrature(z, hessian=False)
         return log_n.to(z.dtype), grad.to(z.dtype)
     table = chebyshev_table()
+    if bound is not None:
+        if bound <= Z_MAX:
+            return table(z)
+        lo, hi = _extremes(z)
     if lo >= -Z_MAX and hi <= 0.0:
         return table(z)
-    log_n = torch.empty(z.shape[0])
-    grad = torch.empty(z.shape[0], 3)
     inside = table.covers(z)
+    log_n = z.new_empty(z.shape[0])
+    grad = z.new_empty(z.shape[0], 3)
     if bool(inside.any()):
         log_n[inside], grad[inside] = table(z[inside])
     outside = ~inside
@@ -112,37 +126,45 @@ class _LogNormalizer(torch.autograd.Function):
         return grad_out[..., None] * grad, None, None
 
 
-def log_normalizer_and_moments(z: Tensor) -> tuple[Tensor, Tensor]:
+def log_normalizer_and_moments(z: Tensor, bound: float | None = None) -> tuple[Tensor, Tensor]:
     """``(log N(z), E[x_i^2])`` from one evaluation, shapes ``(...,)`` and ``(..., 3)``.
 
     Both are differentiable as in :func:`log_normalizer` and
     :func:`second_moments`; use this when both are needed (the entropy).
+    ``bound`` as in :func:`log_normalizer`.
     """
-    lo, hi = _check(z)
+    _check(z, bound)
     flat = z.reshape(-1, 3)
-    log_n, grad = _value_and_grad(flat, lo, hi)
+    log_n, grad = _value_and_grad(flat, bound)
     return (
         _LogNormalizer.apply(flat, log_n, grad).reshape(z.shape[:-1]),
         _SecondMoments.apply(flat, grad).reshape(z.shape),
     )
 
 
-def log_normalizer(z: Tensor) -> Tensor:
+def log_normalizer(z: Tensor, bound: float | None = None) -> Tensor:
     """Exact ``log N(z)`` of the Bingham distribution on S^3.
 
     Args:
         z: dispersions ``(..., 3)`` in any order (``<= 0`` for a Bingham
             distribution). The fourth dispersion (of the mode) is 0.
+        bound: the caller's guarantee that ``-bound <= z <= 0`` (finite), as
+            :meth:`Bingham.from_vector` has by construction. ``z`` is then
+            not checked for NaN or range, and a float32 ``z`` with ``bound <=
+            1000`` (the Chebyshev table's range) is evaluated without any
+            host synchronisation, on any device. ``None`` (default): checked,
+            which costs one synchronisation.
 
     Returns:
         ``(...,)`` tensor of ``log N``, differentiable twice in ``z``.
 
     Raises:
-        ValueError: wrong shape, non-float dtype, or NaN/inf entries.
+        ValueError: wrong shape, non-float dtype, a bad ``bound``, or NaN/inf
+            entries (checked only without ``bound``).
     """
-    lo, hi = _check(z)
+    _check(z, bound)
     flat = z.reshape(-1, 3)
-    log_n, grad = _value_and_grad(flat, lo, hi)
+    log_n, grad = _value_and_grad(flat, bound)
     return _LogNormalizer.apply(flat, log_n, grad).reshape(z.shape[:-1])
 
 
