@@ -9,7 +9,9 @@ import torch
 
 from bpp import Bingham
 from bpp.distributions import kent
+from bpp.distributions.base import score_corrected_mean
 from bpp.distributions.bingham import gram_schmidt, vector_to_parameters
+from bpp.normalizers import second_moments
 from bpp.rotations import random_quaternion
 
 LOG_AREA = math.log(2 * math.pi**2)
@@ -177,20 +179,120 @@ def test_sampler_reports_pathological_rows():
         kent.sample_standard_normals(z, torch.ones(1, dtype=torch.float64))
 
 
-def test_rsample_gradients():
-    gen = torch.Generator().manual_seed(10)
-    M = random_rotation_matrix(1, gen)[0].requires_grad_(True)
-    z = torch.tensor([-8.0, -3.0, -1.0], dtype=torch.float64, requires_grad=True)
-    torch.manual_seed(11)
+def exact_hessian(z) -> torch.Tensor:
+    """``H[j, i] = d^2 log N / dz_j dz_i = d E[(m_j . x)^2] / dz_i``."""
+    zz = torch.tensor(z, dtype=torch.float64, requires_grad=True)
+    m = second_moments(zz)
+    return torch.stack([torch.autograd.grad(m[j], zz, retain_graph=True)[0] for j in range(3)])
+
+
+def per_sample_z_gradients(z, n, seed, rsample_grad):
+    """``g[j, k, i]``: sample ``k``'s estimate of ``d E[(m_j . x)^2] / dz_i``.
+
+    Every row has its own copy of ``z``, so one backward gives the per-sample
+    terms of the surrogate's gradient (times ``n``: the surrogate is a mean).
+    """
+    M = random_rotation_matrix(1, torch.Generator().manual_seed(seed))[0]
+    zr = torch.tensor(z, dtype=torch.float64).expand(n, 3).clone().requires_grad_(True)
+    torch.manual_seed(seed)
+    x, score = Bingham(M, zr).rsample_with_score()
+    if rsample_grad == "pathwise":
+        score = score.detach()
+    proj2 = (x @ M)[:, :3] ** 2
+    grads = []
+    for j in range(3):
+        (g,) = torch.autograd.grad(score_corrected_mean(proj2[:, j], score), zr, retain_graph=True)
+        grads.append(g * n)
+    return torch.stack(grads)
+
+
+@pytest.mark.parametrize(
+    "z",
+    [
+        (-0.02, -0.01, 0.0),  # near uniform
+        (-8.0, -3.0, -1.0),  # mixed
+        (-400.0, -30.0, -0.5),  # concentrated, mixed scales
+        (-50.0, -50.0, -50.0),  # tied, at about SAC's target entropy
+    ],
+)
+def test_unbiased_rsample_gradient_in_z_is_the_exact_hessian(z):
+    n = 20_000
+    g = per_sample_z_gradients(z, n, seed=11, rsample_grad="unbiased")
+    estimate, sem = g.mean(1), g.std(1) / math.sqrt(n)
+    exact = exact_hessian(z)
+    assert bool(((estimate - exact).abs() < 4 * sem).all()), (estimate, exact, sem)
+
+
+def test_pathwise_rsample_gradient_in_z_is_biased():
+    # The accept step depends on z, and the pathwise gradient ignores it: the
+    # test above fails for this estimator, by many standard errors.
+    n = 20_000
+    g = per_sample_z_gradients((-8.0, -3.0, -1.0), n, seed=12, rsample_grad="pathwise")
+    estimate, sem = g.mean(1), g.std(1) / math.sqrt(n)
+    exact = exact_hessian((-8.0, -3.0, -1.0))
+    assert float(((estimate - exact).abs() / sem).max()) > 20
+    # Its sign is right: more |z_1| pulls samples off m_1.
+    assert float(estimate[0, 0]) > 0
+
+
+def test_rsample_gradient_in_m_is_exact_with_the_score_active():
+    # E[(a . x)^2] = a^T M D M^T a with D = diag(E[w w^T]), so the gradient
+    # in M is 2 a a^T M D; the score (active: z needs grad) must not change it.
+    n, z = 20_000, (-8.0, -3.0, -1.0)
+    gen = torch.Generator().manual_seed(13)
+    M0 = random_rotation_matrix(1, gen)[0]
+    a = torch.randn(4, generator=gen, dtype=torch.float64)
+    Mr = M0.expand(n, 4, 4).clone().requires_grad_(True)
+    zr = torch.tensor(z, dtype=torch.float64).expand(n, 3).clone().requires_grad_(True)
+    torch.manual_seed(14)
+    d = Bingham(Mr, zr)
+    x, score = d.rsample_with_score()
+    assert score.shape == (n,) and float(score.detach().abs().max()) == 0.0
+    assert score.requires_grad
+    (g,) = torch.autograd.grad(score_corrected_mean((x @ a) ** 2, score), Mr)
+    g = (g * n).reshape(n, 16)
+    m = d.second_moments[0].detach()
+    D = torch.diag(torch.cat([m, 1 - m.sum(-1, keepdim=True)]))
+    exact = (2 * torch.outer(a, a) @ M0 @ D).reshape(16)
+    sem = g.std(0) / math.sqrt(n)
+    assert bool(((g.mean(0) - exact).abs() < 4 * sem + 1e-12).all()), (g.mean(0), exact)
+
+
+def test_rsample_and_its_score_shapes_and_values():
+    gen = torch.Generator().manual_seed(15)
+    M = random_rotation_matrix(2, gen).requires_grad_(True)
+    z = torch.tensor([[-8.0, -3.0, -1.0], [-2.0, -2.0, 0.0]], dtype=torch.float64)
+    z.requires_grad_(True)
     d = Bingham(M, z)
-    x = d.rsample((20_000,))
-    # Exactly reparameterised in M: x = M w.
-    (gM,) = torch.autograd.grad(x.sum(), M, retain_graph=True)
-    assert bool(torch.isfinite(gM).all()) and float(gM.abs().sum()) > 0
-    # The pathwise gradient in z has the sign of the exact d E[(m1.x)^2] / d z1 > 0.
-    proj1 = (x @ M.detach()[:, 0]) ** 2
-    (gz,) = torch.autograd.grad(proj1.mean(), z)
-    assert float(gz[0]) > 0
+    torch.manual_seed(16)
+    x, score = d.rsample_with_score((5,))
+    torch.manual_seed(16)
+    x_plain = d.sample((5,))
+    assert x.shape == (5, 2, 4) and score.shape == (5, 2)
+    # The same samples as sample(); the score is zero in value, not in gradient.
+    assert torch.allclose(x.detach(), x_plain, atol=1e-12, rtol=0)
+    assert float(score.detach().abs().max()) == 0.0
+    (gz,) = torch.autograd.grad(score.sum(), z)
+    assert float(gz.abs().min()) > 0
+    # Without gradients there is nothing to correct.
+    with torch.no_grad():
+        _, score = d.rsample_with_score((5,))
+    assert not score.requires_grad
+
+
+def test_score_corrected_mean():
+    loss = torch.tensor([1.0, 2.0, 6.0], requires_grad=True)
+    theta = torch.zeros(3, requires_grad=True)
+    score = theta - theta.detach()
+    out = score_corrected_mean(loss, score)
+    assert float(out) == pytest.approx(3.0)
+    g_loss, g_theta = torch.autograd.grad(out, (loss, theta))
+    assert torch.allclose(g_loss, torch.full((3,), 1 / 3))
+    # Each row's loss minus the mean of the others, over B.
+    assert torch.allclose(g_theta, torch.tensor([-3.0, -1.5, 4.5]) / 3)
+    assert score_corrected_mean(loss, torch.zeros(3)).grad_fn is not None
+    with pytest.raises(ValueError, match=r"shape \(B,\)"):
+        score_corrected_mean(loss, torch.zeros(2))
 
 
 # -------------------------------------------------------------------- shapes

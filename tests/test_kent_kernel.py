@@ -166,3 +166,54 @@ def test_rsample_rebuilds_the_samples_that_sample_draws():
     assert x_grad.requires_grad and not x_plain.requires_grad
     assert x_grad.shape == x_plain.shape == (1000, 3, 4)
     assert torch.allclose(x_grad.detach(), x_plain, atol=1e-12, rtol=0)
+
+
+# ------------------------------------------------------------ the torch sampler
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.mark.parametrize("first_round", [1, 16])
+def test_torch_sampler_is_exact_in_both_phases(first_round, monkeypatch):
+    """Counts follow the exact acceptance rate and moments the exact ones.
+
+    With a first round of one proposal about half the rows go on to the
+    compacted later rounds, so both phases are exercised.
+    """
+    monkeypatch.setattr(kent, "FIRST_ROUND", first_round)
+    n = 20_000
+    d, z, b, _ = rows((-50.0, -10.0, -1.0), 1, torch.float64, seed=3)
+    z, b = z.expand(n, 3), b.expand(n)
+    eps, proposals = kent.sample_standard_normals(z, b, torch.Generator().manual_seed(4))
+    assert eps.shape == (4, n) and proposals.shape == (n,) and bool((proposals >= 1).all())
+    rate = float(d.acceptance_rate[0])
+    empirical = 1.0 / float(proposals.double().mean())
+    sem = math.sqrt(1.0 - rate) / rate / math.sqrt(n) * rate**2
+    assert abs(empirical - rate) < 4 * sem, (empirical, rate)
+    w2 = kent.propose_directions(eps, z, b)[:3] ** 2
+    exact = d.second_moments[0]
+    assert bool(((w2.mean(1) - exact).abs() < 4 * w2.std(1) / math.sqrt(n)).all())
+
+
+def test_torch_sampler_empty_batch():
+    eps, proposals = kent.sample_standard_normals(torch.zeros(0, 3), torch.ones(0))
+    assert eps.shape == (4, 0) and proposals.shape == (0,)
+
+
+@cuda
+def test_sampler_on_cuda_matches_exact_moments():
+    n = 40_000
+    gen = torch.Generator().manual_seed(20)
+    M, _ = torch.linalg.qr(torch.randn(4, 4, generator=gen, dtype=torch.float64))
+    z = torch.tensor([-400.0, -30.0, -0.5])
+    d = Bingham(M.float().cuda(), z.cuda())
+    torch.manual_seed(21)
+    x, proposals = d.sample_with_proposal_counts((n,))
+    assert x.is_cuda and x.shape == (n, 4) and bool((proposals >= 1).all())
+    proj2 = ((x.double() @ M.cuda())[:, :3] ** 2).cpu()
+    exact = Bingham(M, z.double()).second_moments
+    assert bool(((proj2.mean(0) - exact).abs() < 4 * proj2.std(0) / math.sqrt(n)).all())
+    # rsample and its score work there too.
+    zg = z.cuda().requires_grad_(True)
+    x, score = Bingham(M.float().cuda(), zg).rsample_with_score((8,))
+    (g,) = torch.autograd.grad((x.sum() + score.sum()), zg)
+    assert g.is_cuda and bool(torch.isfinite(g).all())

@@ -177,6 +177,43 @@ def test_float32_gradient_matches_float64():
     assert torch.allclose(g32.double(), g64, rtol=1e-4, atol=1e-7)
 
 
+def test_a_known_bound_gives_the_same_values_unchecked():
+    gen = torch.Generator().manual_seed(5)
+    z = -500 * torch.rand(64, 3, generator=gen)
+    for bound, dtype in [(500.0, torch.float32), (2000.0, torch.float32), (500.0, torch.float64)]:
+        zt = z.to(dtype).requires_grad_(True)
+        value = log_normalizer(zt, bound=bound)
+        (grad,) = torch.autograd.grad(value.sum(), zt)
+        zr = z.to(dtype).requires_grad_(True)
+        ref = log_normalizer(zr)
+        (ref_grad,) = torch.autograd.grad(ref.sum(), zr)
+        assert torch.equal(value, ref) and torch.equal(grad, ref_grad)
+    # The caller vouches for z: NaN is not caught (it propagates).
+    assert bool(torch.isnan(log_normalizer(torch.tensor([float("nan"), -1.0, 0.0]), bound=10.0)))
+    with pytest.raises(ValueError, match="bound"):
+        log_normalizer(z, bound=-1.0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_float32_on_cuda_uses_the_table(reference_values):
+    table = chebyshev_table.chebyshev_table()
+    z = torch.tensor(REFERENCE_POINTS, dtype=torch.float32)
+    inside = table.covers(z)
+    for bound in (None, 1000.0):
+        zc = z[inside].cuda().requires_grad_(True)
+        value = log_normalizer(zc, bound=bound)
+        (grad,) = torch.autograd.grad(value.sum(), zc)
+        assert value.is_cuda and value.dtype == torch.float32
+        ref = torch.tensor(reference_values, dtype=torch.float64)[inside]
+        assert float((value.cpu().double() - ref).abs().max()) <= 2e-6
+        assert torch.allclose(grad.cpu(), second_moments(z[inside].double()).float(), rtol=1e-4)
+    # Rows beyond the table go to the quadrature on the device as well.
+    far = torch.tensor([[-5000.0, -20.0, -1.0]])
+    assert torch.allclose(
+        log_normalizer(far.cuda()).cpu().double(), log_normalizer(far.double()), atol=2e-6
+    )
+
+
 def test_second_moments_are_probabilities():
     gen = torch.Generator().manual_seed(2)
     z = -500 * torch.rand(32, 3, generator=gen, dtype=torch.float64)

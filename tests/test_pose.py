@@ -110,6 +110,42 @@ def test_bpp_pose_rsample_reaches_every_parameter() -> None:
     assert bool((params.grad[:, 3:19].abs().sum(-1) > 0).all())
 
 
+def test_rsample_grad_selects_the_score() -> None:
+    params = _raw(4, 27, seed=6).requires_grad_(True)
+    actions = {}
+    for rsample_grad in ("unbiased", "pathwise"):
+        dist = BPPPoseHead(squash=True, rsample_grad=rsample_grad).distribution(params)
+        torch.manual_seed(6)
+        action, log_prob, score = dist.rsample_with_log_prob_and_score()
+        actions[rsample_grad] = action.detach()
+        torch.testing.assert_close(log_prob, dist.log_prob(action), rtol=1e-6, atol=1e-6)
+        assert score.shape == (4,) and float(score.detach().abs().max()) == 0.0
+        if rsample_grad == "pathwise":
+            assert not score.requires_grad
+            continue
+        # The score corrects the dispersions (params 0:3) only: the Bingham and
+        # its proposal do not depend on M, nor on the Gaussian parts.
+        (g,) = torch.autograd.grad(score.sum(), params)
+        assert bool((g[:, :3].abs().sum(-1) > 0).all())
+        assert float(g[:, 3:].abs().max()) == 0.0
+    torch.testing.assert_close(actions["unbiased"], actions["pathwise"], rtol=0, atol=0)
+    # Gaussian heads have an exact reparameterisation: a constant zero score.
+    dist = GPPPoseHead(squash=True).distribution(_raw(4, 16, seed=7).requires_grad_(True))
+    _, _, score = dist.rsample_with_log_prob_and_score()
+    assert not score.requires_grad and float(score.abs().max()) == 0.0
+
+
+def test_heads_skip_validation_but_direct_construction_validates() -> None:
+    dist = BinghamRotationHead().distribution(_raw(2, 19, seed=8))
+    assert dist.bingham._validate_args is False
+    # The head's distribution samples and evaluates without any check of the value.
+    assert dist.log_prob(torch.ones(2, 4, dtype=torch.float64)).shape == (2,)
+    with pytest.raises(ValueError, match="orthogonal"):
+        Bingham(2 * torch.eye(4), torch.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        Bingham.from_vector(torch.full((19,), float("nan")))
+
+
 def test_bingham_target_entropy_value_and_reference_concentration() -> None:
     """H* = log(2 pi^2) - 3 (1 + log 2); the isotropic Bingham at c = 55.89 has it."""
     target = bingham_target_entropy()
@@ -170,6 +206,8 @@ def test_make_head_box_kinds() -> None:
         (lambda: make_head("gpp_pose", action_dim=7), "8-D actions"),
         (lambda: make_head("gaussian", action_dim=2, gripper=False), "pose kinds"),
         (lambda: make_head("gpp_rotation", z_max=100.0), "Bingham kinds"),
+        (lambda: make_head("gpp_pose", rsample_grad="pathwise"), "Bingham kinds"),
+        (lambda: BinghamRotationHead(rsample_grad="exact"), "rsample_grad must be one of"),
         (lambda: BinghamRotationHead(z_max=-1.0), "z_max"),
         (lambda: PoseHead(GPPRotationHead(), DiagGaussianHead(2), None), "translation head"),
     ],

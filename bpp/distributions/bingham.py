@@ -137,10 +137,11 @@ class Bingham(Distribution):
     ``r`` do not depend on it. :func:`~bpp.distributions.base.score_corrected_mean`
     forms the surrogate loss.
 
-    ``validate_args=False`` skips every check, and with it every host
-    synchronisation (the policy heads build their distributions so); a
-    distribution from :meth:`from_vector` then also evaluates ``log N``
-    without one.
+    ``validate_args=False`` skips every check and the host synchronisations
+    they cost (the policy heads build their distributions so). A
+    distribution from :meth:`from_vector` knows ``|z| <= z_max`` and then
+    evaluates a float32 ``log N`` without any synchronisation (for ``z_max
+    <= 1000``); the torch sampler synchronises once per call.
     """
 
     arg_constraints = {}  # noqa: RUF012 -- validated by hand below, with clearer messages
