@@ -99,7 +99,7 @@ def main() -> None:
             var_ratio = float((var / var_pathwise).mean())
             rmse = float(((mean - exact).pow(2) + var / batch).mean().sqrt()) / scale
             print(
-                f"{str(z):>22} {estimator:>9} {' '.join(f'{r:.3f}' for r in ratio):>20} "
+                f"{z!s:>22} {estimator:>9} {' '.join(f'{r:.3f}' for r in ratio):>20} "
                 f"{bias_se:>14.1f} {var_ratio:>10.2f} {rmse:>10.3f}"
             )
 
