@@ -45,7 +45,7 @@ from torch import Tensor, nn
 
 from bpp.algos.buffers import ReplayBuffer
 from bpp.algos.optim import subnormals_flushed
-from bpp.distributions.base import ActionDistribution, PolicyHead
+from bpp.distributions.base import ActionDistribution, PolicyHead, score_corrected_mean
 from bpp.networks import MLP, NetworkConfig, make_encoder
 
 
@@ -325,8 +325,10 @@ class SAC:
         obs, action = batch["obs"], batch["action"]
         reward, next_obs, terminated = batch["reward"], batch["next_obs"], batch["terminated"]
 
-        # 1. Reparameterised action of the current actor.
-        action_pi, log_prob_pi = self.policy.distribution(obs).rsample_with_log_prob()
+        # 1. Reparameterised action of the current actor, with its score (zero
+        # for Gaussians; a Bingham's acceptance-rejection correction).
+        dist_pi = self.policy.distribution(obs)
+        action_pi, log_prob_pi, score_pi = dist_pi.rsample_with_log_prob_and_score()
 
         # 2. Temperature, read before its own update.
         alpha = self.alpha
@@ -349,11 +351,12 @@ class SAC:
         critic_loss.backward()
         self.critic_opt.step()
 
-        # 5. Actor step against the updated critics, which are held fixed here.
+        # 5. Actor step against the updated critics, which are held fixed here. The
+        # score term makes a Bingham's gradient unbiased (bpp.distributions.base).
         self.critic.requires_grad_(False)
         min_q_pi = self.critic(obs, action_pi).amin(0)
         self.critic.requires_grad_(True)
-        actor_loss = (alpha * log_prob_pi - min_q_pi).mean()
+        actor_loss = score_corrected_mean(alpha * log_prob_pi - min_q_pi, score_pi)
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
