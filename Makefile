@@ -4,40 +4,68 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
+BPP    := $(VENV)/bin/bpp
 STAMP  := $(VENV)/.bpp-installed
 VULKAN := $(VENV)/.vulkan-ready
 KERNELS := $(VENV)/.kernels-built
 CONFIG ?= configs/wahba_sac_bpp.yaml
-# Each `make run` is a new run (runs/<RUN_ID>); earlier runs are kept.
-RUN_ID ?= $(basename $(notdir $(CONFIG)))-$(shell date +%Y%m%d-%H%M%S)
+RUNS   ?= runs
+NAME   := $(basename $(notdir $(CONFIG)))
+# Each `make run` is a new run, $(RUNS)/<config name>-<date>-<time>; earlier runs are kept.
+RUN_ID ?= $(NAME)-$(shell date +%Y%m%d-%H%M%S)
+# The newest run of CONFIG that `make run` started (the timestamps sort as text).
+DIGITS := [0-9][0-9][0-9][0-9]
+LAST_RUN = $(notdir $(lastword $(sort $(wildcard $(RUNS)/$(NAME)-$(DIGITS)[0-9][0-9][0-9][0-9]-$(DIGITS)[0-9][0-9]))))
+# pyproject.toml's requires-python.
+PY_SUPPORTED := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] < (3, 13))
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run resume test lint bench clean
 
 setup: $(STAMP) $(VULKAN) $(KERNELS)
 
-# torch first, pinned to the CPU build on local disk; an unpinned torch would
-# pull a multi-GB CUDA build.
+# The interpreter is checked before a venv is made from it. torch comes first,
+# pinned to the CPU build on local disk; an unpinned torch would pull a
+# multi-GB CUDA build.
 $(STAMP): pyproject.toml
+	@interp=$(PY); test -x $(PY) || interp=$(PYTHON); \
+	$$interp -c '$(PY_SUPPORTED)' 2>/dev/null || { \
+	    version=$$($$interp --version 2>/dev/null) || version="not found"; \
+	    echo "error: bpp needs Python 3.11 or 3.12 (pyproject.toml: requires-python >=3.11,<3.13)," \
+	        "but '$$interp' is $$version." >&2; \
+	    echo "Install Python 3.11 or 3.12 and name it, e.g. 'make PYTHON=python3.12 run'" \
+	        "(after 'make clean' if $(VENV) was made with another one)." >&2; \
+	    exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e ".[all]"
 	touch $@
 
-# SAPIEN needs a Vulkan device even when nothing is rendered.
+# SAPIEN needs a Vulkan device even when nothing is rendered. Where the script
+# cannot install one (not root, not Debian 12) it warns and exits 3, and the
+# setup goes on without the simulator: Wahba runs and the ManiSkill tests
+# skip. That outcome is not stamped, so the next make checks again. Any other
+# failure stops the setup, and in CI (CI=true) so does exit 3's case.
 $(VULKAN): scripts/setup_vulkan.sh $(STAMP)
-	bash scripts/setup_vulkan.sh $(PY)
-	touch $@
+	@bash scripts/setup_vulkan.sh $(PY); status=$$?; \
+	if [ $$status -eq 0 ]; then touch $@; elif [ $$status -ne 3 ]; then exit $$status; fi
 
 # The C++ kernels (bpp/kernels) compile in a few seconds each; building them
 # here keeps that out of the first training step. Without a compiler bpp
-# falls back to pure torch, so a failed build does not stop the setup.
+# falls back to pure torch, so a failed build does not stop the setup; it is
+# not stamped either, so the next make tries again.
 $(KERNELS): $(wildcard bpp/kernels/*.cpp) $(STAMP)
-	$(PY) -m bpp.kernels || echo "warning: C++ kernels unavailable; bpp uses its pure-torch paths"
-	touch $@
+	@if $(PY) -m bpp.kernels; then touch $@; else \
+	    echo "warning: C++ kernels unavailable; bpp uses its pure-torch paths" >&2; fi
 
 run: setup
-	$(VENV)/bin/bpp train --config $(CONFIG) --set run_id=$(RUN_ID)
+	$(BPP) train --config $(CONFIG) --set output_dir=$(RUNS) --set run_id=$(RUN_ID)
+
+# Continue the newest `make run` of CONFIG from its latest checkpoint.
+resume: setup
+	@test -n "$(LAST_RUN)" || { \
+	    echo "error: no run of $(CONFIG) in $(RUNS)/ to resume; 'make run' starts one" >&2; exit 2; }
+	$(BPP) train --config $(CONFIG) --set output_dir=$(RUNS) --set run_id=$(LAST_RUN) --resume
 
 test: setup
 	$(PY) -m pytest

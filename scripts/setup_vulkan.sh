@@ -9,8 +9,14 @@
 # Usage: bash scripts/setup_vulkan.sh [PYTHON]   (PYTHON defaults to .venv/bin/python)
 #
 # Idempotent: when SAPIEN already finds a device it only runs the probe (about
-# a second) and exits 0. It exits non-zero with a message naming what to
-# install when it cannot make a device appear.
+# a second) and exits 0. Otherwise, as root on Debian 12, it installs the
+# driver and exits 1 if that does not make a device appear. Elsewhere (not
+# root, another system, no sapien) it cannot install anything: it prints what
+# to install and exits 3, which `make setup` takes as "no simulator" and goes
+# on (Wahba needs none; the ManiSkill tests skip). In CI (CI set and not
+# false/0) that case exits 1 too, so a broken CI machine fails its setup.
+#
+# Exit status: 0 device found, 1 failed, 3 no device and none installable here.
 set -euo pipefail
 
 PY="${1:-.venv/bin/python}"
@@ -36,13 +42,34 @@ EOF
     exit 1
 }
 
+in_ci() {
+    [[ -n "${CI:-}" && "${CI,,}" != "false" && "${CI}" != "0" ]]
+}
+
+# No device, and nothing this script can do about it here.
+cannot_install() {
+    if in_ci; then
+        fail "$1 (CI is set, so a missing simulator is an error)"
+    fi
+    cat >&2 <<EOF
+setup_vulkan: warning: $1.
+SAPIEN (ManiSkill3's simulator) will not run, so the ManiSkill tasks are unavailable and the
+tests marked 'sim' skip. The Wahba task and everything else work without it.
+To enable the simulator, install Mesa's lavapipe Vulkan driver >= ${MIN_MESA_MAJOR} and the loader:
+  Debian 12: as root, run: bash scripts/setup_vulkan.sh $PY
+             (it adds bookworm-backports to the apt sources and runs
+             apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)
+  other distributions: mesa-vulkan-drivers (or mesa-vulkan-swrast) >= ${MIN_MESA_MAJOR} and libvulkan1
+EOF
+    exit 3
+}
+
 if [[ ! -x "$PY" ]]; then
     echo "setup_vulkan: python interpreter '$PY' not found or not executable" >&2
     exit 1
 fi
 if ! "$PY" -c "import sapien" >/dev/null 2>&1; then
-    echo "setup_vulkan: '$PY' cannot import sapien; install the project's [sim] extra first" >&2
-    exit 1
+    cannot_install "'$PY' cannot import sapien; install the project's [sim] extra (pip install -e '.[sim]')"
 fi
 
 if probe; then
@@ -50,15 +77,15 @@ if probe; then
     exit 0
 fi
 
-echo "setup_vulkan: SAPIEN finds no Vulkan device; installing Mesa lavapipe"
-if [[ "$(id -u)" != "0" ]]; then
-    fail "not running as root, so cannot install the driver"
-fi
-codename="$(. /etc/os-release && echo "${VERSION_CODENAME:-}")"
+codename="$( (. /etc/os-release && echo "${VERSION_CODENAME:-}") 2>/dev/null || true)"
 if [[ "$codename" != "bookworm" ]]; then
-    fail "automatic install supports Debian 12 (bookworm) only; this is '${codename:-unknown}'"
+    cannot_install "SAPIEN finds no Vulkan device, and the automatic driver install supports Debian 12 (bookworm) only; this is '${codename:-unknown}'"
+fi
+if [[ "$(id -u)" != "0" ]]; then
+    cannot_install "SAPIEN finds no Vulkan device, and installing the driver needs root"
 fi
 
+echo "setup_vulkan: SAPIEN finds no Vulkan device; installing Mesa lavapipe"
 if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
     cat >"$BACKPORTS_LIST" <<EOF
 Types: deb

@@ -1,19 +1,25 @@
 """ManiSkill3 pose tasks behind the pose action adapter (CPU sim, CPU render).
 
 Tests marked ``sim`` need mani_skill, sapien and a Vulkan device
-(``scripts/setup_vulkan.sh``). Envs are built once per module and reset with a
-fixed seed in each test, because building one costs up to a few seconds.
+(``scripts/setup_vulkan.sh``). Where one is missing they skip, saying which and
+what to install, except in CI (``CI`` set and not ``false``/``0``), where they
+run and fail: CI must have the simulator. Envs are built once per module and
+reset with a fixed seed in each test, because building one costs up to a few
+seconds.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import os
 
 import numpy as np
 import pytest
 import torch
 
 import envs
+from bpp.distributions import pose
 from envs.maniskill.config import ManiSkillConfig
 from envs.maniskill.layout import POSE_ACTION_LAYOUT
 from envs.maniskill.pose_action import (
@@ -23,6 +29,7 @@ from envs.maniskill.pose_action import (
     unit_quaternion,
     validate_pose_action,
 )
+from envs.maniskill.vulkan import VulkanUnavailableError, require_vulkan_device
 
 torch.set_num_threads(1)
 sim = pytest.mark.sim
@@ -30,6 +37,32 @@ sim = pytest.mark.sim
 pytestmark = pytest.mark.filterwarnings("ignore:__array_wrap__:DeprecationWarning")
 
 GRIPPER_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def _simulator_missing() -> str | None:
+    """Why ManiSkill cannot run here (a missing package or Vulkan device), or None."""
+    for module in ("mani_skill", "sapien"):
+        if importlib.util.find_spec(module) is None:
+            return f"{module} is not installed; install the project's [sim] extra"
+    try:
+        require_vulkan_device()
+    except VulkanUnavailableError as err:
+        return str(err)
+    return None
+
+
+@pytest.fixture(scope="module")
+def simulator() -> None:
+    """Skip (outside CI) when the simulator cannot run; checked once per module."""
+    reason = _simulator_missing()
+    if reason is not None and os.environ.get("CI", "").lower() in ("", "false", "0"):
+        pytest.skip(f"no simulator: {reason}")
+
+
+@pytest.fixture(autouse=True)
+def _sim_tests_need_the_simulator(request: pytest.FixtureRequest) -> None:
+    if request.node.get_closest_marker("sim") is not None:
+        request.getfixturevalue("simulator")
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -46,8 +79,6 @@ def _angle(q1: np.ndarray, q2: np.ndarray) -> float:
 
 
 def test_layout_matches_policy_heads() -> None:
-    # bpp's pose head is written alongside; skip only while it cannot be imported.
-    pose = pytest.importorskip("bpp.distributions.pose")
     assert POSE_ACTION_LAYOUT.translation == pose.TRANSLATION == slice(0, 3)
     assert POSE_ACTION_LAYOUT.quaternion == pose.QUATERNION == slice(3, 7)
     assert POSE_ACTION_LAYOUT.gripper == pose.GRIPPER == slice(7, 8)
@@ -133,21 +164,21 @@ def test_largest_step_rotation_is_not_clipped_by_controller() -> None:
 
 
 @pytest.fixture(scope="module")
-def pick_delta():
+def pick_delta(simulator):
     env = envs.make("PickCube-v1", action_mode="delta", seed=0)
     yield env
     env.close()
 
 
 @pytest.fixture(scope="module")
-def pick_pose():
+def pick_pose(simulator):
     env = envs.make("PickCube-v1", action_mode="next_best_pose", seed=0)
     yield env
     env.close()
 
 
 @pytest.fixture(scope="module")
-def reach_pose():
+def reach_pose(simulator):
     env = envs.make("ReachPose-v1", action_mode="next_best_pose", seed=0)
     yield env
     env.close()
@@ -156,8 +187,6 @@ def reach_pose():
 @sim
 def test_vulkan_device_found_and_error_says_what_to_install(monkeypatch) -> None:
     import sapien
-
-    from envs.maniskill.vulkan import VulkanUnavailableError, require_vulkan_device
 
     require_vulkan_device()
 
