@@ -15,7 +15,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from services.config import ConfigError, load_config
+from services.config import ConfigError, describe_env_overrides, load_config
 from services.train import train
 
 __all__ = ["main"]
@@ -63,6 +63,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bpp`` console script; returns the exit status."""
     parser = _parser()
     args = parser.parse_args(argv)
+    if overrides := describe_env_overrides(os.environ):
+        print(f"bpp: environment overrides: {', '.join(overrides)}", file=sys.stderr)
     if args.command == "train":
         try:
             config = load_config(args.config, args.overrides, environ=os.environ)

@@ -39,6 +39,7 @@ __all__ = [
     "HeadConfig",
     "RunConfig",
     "apply_overrides",
+    "describe_env_overrides",
     "env_overrides",
     "load_config",
 ]
@@ -252,6 +253,22 @@ def env_overrides(environ: Mapping[str, str], model: type[BaseModel] = RunConfig
         parts = name[len(ENV_PREFIX) :].lower().split(ENV_NESTING)
         if parts[0] in model.model_fields:
             out.append(f"{'.'.join(parts)}={value}")
+    return out
+
+
+def describe_env_overrides(
+    environ: Mapping[str, str], model: type[BaseModel] = RunConfig
+) -> list[str]:
+    """Each override of :func:`env_overrides` with the variable that sets it.
+
+    ``{"BPP_SEED": "3"}`` gives ``["seed=3 (BPP_SEED)"]``; an environment with
+    no config variables gives ``[]``. For the start of a run, so that a stray
+    variable in the shell cannot change a run unseen.
+    """
+    out = []
+    for item in env_overrides(environ, model):
+        key = item.partition("=")[0]
+        out.append(f"{item} ({ENV_PREFIX}{key.upper().replace('.', ENV_NESTING)})")
     return out
 
 

@@ -1,11 +1,18 @@
 """Run configs: every shipped YAML validates, and bad input names the field and what it allows."""
 
+import os
 from pathlib import Path
 
 import pytest
 
 from services.cli import main
-from services.config import ConfigError, RunConfig, apply_overrides, load_config
+from services.config import (
+    ConfigError,
+    RunConfig,
+    apply_overrides,
+    describe_env_overrides,
+    load_config,
+)
 
 CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.yaml"))
 
@@ -120,7 +127,33 @@ def test_bad_environment_variable_names_the_variable():
         load_config(None, environ={"BPP_SAC__BATCH_SIZE": "-1"})
 
 
-def test_cli_reads_environment_variables(tmp_path, capsys, monkeypatch):
+def test_environment_overrides_are_described_with_their_variables():
+    environ = {
+        "BPP_SAC__BATCH_SIZE": "64",
+        "bpp_sac__net__hidden": "[32,32]",
+        "BPP_SEED": "7",
+        "BPP_NATIVE": "0",
+        "HOME": "/root",
+    }
+    assert describe_env_overrides(environ) == [
+        "sac.batch_size=64 (BPP_SAC__BATCH_SIZE)",
+        "seed=7 (BPP_SEED)",
+        "sac.net.hidden=[32,32] (BPP_SAC__NET__HIDDEN)",
+    ]
+    assert describe_env_overrides({"BPP_NATIVE": "0", "HOME": "/root"}) == []
+
+
+def test_cli_reads_environment_variables_and_says_so(tmp_path, capsys, monkeypatch):
+    for name in [n for n in os.environ if n.upper().startswith("BPP_")]:
+        monkeypatch.delenv(name)
+    path = tmp_path / "bad.yaml"
+    path.write_text("total_steps: -5\n")
+    assert main(["train", "--config", str(path)]) == 2
+    assert "environment overrides" not in capsys.readouterr().err
     monkeypatch.setenv("BPP_TOTAL_STEPS", "-5")
+    monkeypatch.setenv("BPP_SEED", "3")
     assert main(["train", "--config", str(CONFIGS[0])]) == 2
-    assert "total_steps" in capsys.readouterr().err
+    err = capsys.readouterr().err.splitlines()
+    applied = "seed=3 (BPP_SEED), total_steps=-5 (BPP_TOTAL_STEPS)"
+    assert err[0] == f"bpp: environment overrides: {applied}"
+    assert err[1].startswith("bpp: error:") and "total_steps" in err[2]
