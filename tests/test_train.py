@@ -1,6 +1,14 @@
-"""Single-process training: determinism, resume, the CLI, and a short learning test."""
+"""Single-process training: determinism, resume, the CLI, ``make run``/``make resume``, and a
+short learning test."""
 
 import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,6 +125,73 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
     assert kinds.count("train") == 1 and kinds[-1] == "eval"
     assert main(["train", "--config", str(config)]) == 2
     assert "--resume" in capsys.readouterr().err
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make, for the README's commands")
+def test_make_resume_continues_an_interrupted_make_run(tmp_path):
+    """The README's recovery path: ``make run``, Ctrl-C after a checkpoint, ``make resume``."""
+    venv = Path(sys.executable).parent.parent
+    if not (venv / "bin" / "bpp").is_file():
+        pytest.skip(f"no bpp console script in {venv} (pip install -e . there)")
+    data = tiny(tmp_path, "sac", total_steps=10**6, checkpoint_every=32, eval_every=0)
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps(data.model_dump(mode="json")))  # JSON is YAML
+    runs = tmp_path / "runs"
+    env = {k: v for k, v in os.environ.items() if not k.upper().startswith("BPP_")}
+    # `-o setup`: the environment this test runs in is the set-up one.
+    make = ["make", "-s", "-o", "setup", f"VENV={venv}", f"CONFIG={config}", f"RUNS={runs}"]
+
+    nothing = subprocess.run([*make, "resume"], cwd=REPO, env=env, capture_output=True, text=True)
+    assert nothing.returncode != 0 and "no run of" in nothing.stderr
+
+    run = subprocess.Popen(
+        [*make, "run"],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not list(runs.glob("tiny-*/checkpoints/latest")):
+            assert run.poll() is None, run.stderr.read()
+            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            time.sleep(0.2)
+        os.killpg(run.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends
+        run.wait(timeout=60)
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait()
+    run.stderr.close()
+    assert run.returncode != 0
+    (run_dir,) = runs.glob("tiny-*")
+    _, meta = load_checkpoint(run_dir)
+    interrupted_at = meta["steps"]
+    assert 32 <= interrupted_at < 10**6
+    # An older run of the same config: `make resume` must pick the newest.
+    (runs / "tiny-20000101-000000").mkdir()
+
+    target = interrupted_at + 48
+    resumed = subprocess.run(
+        [*make, "resume"],
+        cwd=REPO,
+        env={**env, "BPP_TOTAL_STEPS": str(target)},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"environment overrides: total_steps={target} (BPP_TOTAL_STEPS)" in resumed.stderr
+    assert f"done: {target} env steps" in resumed.stdout
+    assert f"run directory: {run_dir}" in resumed.stdout
+    steps = [r["step"] for r in records(run_dir) if r["kind"] == "train"]
+    assert steps == list(range(16, target + 1, 16))  # cut back to the checkpoint, then continued
 
 
 @pytest.mark.slow
