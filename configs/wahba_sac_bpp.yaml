@@ -42,6 +42,8 @@ sac:
     hidden: [64, 64]
 total_steps: 15000
 eval_every: 2500
+# An interrupted `make run` continues from here with `make resume`.
+checkpoint_every: 1000
 eval_episodes: 500
 log_every: 1000
 threads: 1

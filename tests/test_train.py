@@ -140,7 +140,10 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
     config = tmp_path / "tiny.yaml"
     config.write_text(json.dumps(data.model_dump(mode="json")))  # JSON is YAML
     runs = tmp_path / "runs"
+    # No stray config variables, and no flags of a `make test` this runs under.
+    inherited = ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")
     env = {k: v for k, v in os.environ.items() if not k.upper().startswith("BPP_")}
+    env = {k: v for k, v in env.items() if k not in inherited}
     # `-o setup`: the environment this test runs in is the set-up one.
     make = ["make", "-s", "-o", "setup", f"VENV={venv}", f"CONFIG={config}", f"RUNS={runs}"]
 
