@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 import torch
 
+from envs import WahbaBatch
+from services.actor import EnvGroup, evaluate
 from services.checkpoint import load_checkpoint
 from services.cli import main
 from services.config import ConfigError, validate_config
-from services.train import train
+from services.train import EVAL_ACTOR_INDEX, train
 
 NET = {
     "encoder": "pointnet",
@@ -26,18 +28,30 @@ NET = {
 }
 #: Fields of a metrics record that measure time, not the run.
 TIMING = ("wall_s", "steps_per_s")
-#: The learning test: targets within MAX_ANGLE degrees of the identity, TEST_STEPS env steps.
-MAX_ANGLE = 60.0
-TEST_STEPS = 2500
-SAC_TEST = {
+#: The learning test: Wahba over all of SO(3) (target angles up to MAX_ANGLE degrees),
+#: LEARN_STEPS env steps of one env with LEARN_MATCHES vector pairs, SAC with LEARN_SAC.
+MAX_ANGLE = 180.0
+LEARN_STEPS = 8000
+LEARN_MATCHES = 32
+#: One env, train_freq=1, gradient_steps=1: one gradient step per transition, whether
+#: SAC's schedule counts env steps or vector steps.
+LEARN_SAC = {
     "learning_rate": 1e-3,
-    "buffer_size": 5000,
+    "buffer_size": 20_000,
     "batch_size": 64,
     "learning_starts": 256,
+    "train_freq": 1,
+    "gradient_steps": 1,
     "n_critics": 1,
     "ent_coef": "auto_0.01",
-    "net": {**NET, "hidden": [32, 32]},
+    "net": {
+        "encoder": "pointnet",
+        "pointnet": {"conv_widths": [16, 32, 64], "head_widths": [64], "features_dim": 64},
+        "hidden": [64, 64],
+    },
 }
+#: The learned mode's mean angle error must be below this fraction of the identity's.
+LEARNED_FRACTION = 0.8
 
 
 def tiny(tmp_path, algo, run_id="run", **top):
@@ -150,19 +164,15 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
     nothing = subprocess.run([*make, "resume"], cwd=REPO, env=env, capture_output=True, text=True)
     assert nothing.returncode != 0 and "no run of" in nothing.stderr
 
-    run = subprocess.Popen(
-        [*make, "run"],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
+    log = tmp_path / "make-run.log"
+    with log.open("w") as out:
+        run = subprocess.Popen(
+            [*make, "run"], cwd=REPO, env=env, stdout=out, stderr=out, start_new_session=True
+        )
     try:
         deadline = time.monotonic() + 120
         while not list(runs.glob("tiny-*/checkpoints/latest")):
-            assert run.poll() is None, run.stderr.read()
+            assert run.poll() is None, log.read_text()
             assert time.monotonic() < deadline, "no checkpoint within 120 s"
             time.sleep(0.2)
         os.killpg(run.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends
@@ -171,8 +181,7 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
             run.wait()
-    run.stderr.close()
-    assert run.returncode != 0
+    assert run.returncode != 0, log.read_text()
     (run_dir,) = runs.glob("tiny-*")
     _, meta = load_checkpoint(run_dir)
     interrupted_at = meta["steps"]
@@ -197,21 +206,39 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
     assert steps == list(range(16, target + 1, 16))  # cut back to the checkpoint, then continued
 
 
+class IdentityPolicy(torch.nn.Module):
+    """Acts with the identity rotation whatever it observes."""
+
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        action = torch.zeros(obs.shape[0], 4)
+        action[:, 0] = 1.0
+        return action
+
+
 @pytest.mark.slow
-def test_sac_bpp_on_wahba_beats_a_random_policy(tmp_path):
-    """A uniform random rotation scores E[-8 (1 - (q . q*)^2)] = -8 (1 - 1/4) = -6, since
-    (q . q*)^2 ~ Beta(1/2, 3/2) for q uniform on S^3. With targets within MAX_ANGLE of the
-    identity, a policy that has learned anything scores far above that."""
+def test_sac_bpp_on_wahba_reads_its_observations(tmp_path):
+    """The mode's mean angle error must be well below the best a blind policy can do.
+
+    The targets' axes are uniform and their angles uniform on [0, MAX_ANGLE], so a policy that
+    ignores its observation does best with the identity, whose error is each target's own
+    angle (mean MAX_ANGLE / 2). A uniformly random action errs by pi/2 + 2/pi (126.5 degrees).
+    Passing needs mode actions that depend on the observed vector pairs.
+    """
     torch.set_num_threads(1)
     config = tiny(
         tmp_path,
         "sac",
-        total_steps=TEST_STEPS,
+        total_steps=LEARN_STEPS,
         eval_every=0,
         eval_episodes=500,
-        env={"num_envs": 8, "wahba": {"n_matches": 8, "max_angle_deg": MAX_ANGLE}},
-        sac=SAC_TEST,
+        env={"num_envs": 1, "wahba": {"n_matches": LEARN_MATCHES, "max_angle_deg": MAX_ANGLE}},
+        sac=LEARN_SAC,
     )
     summary = train(config)
-    assert summary["eval"]["return_mean"] > -3.0, summary
+    episodes = EnvGroup(
+        WahbaBatch(config.eval_episodes, config.env.wahba), config.seed, EVAL_ACTOR_INDEX
+    )
+    identity = evaluate(IdentityPolicy(), episodes, config.eval_episodes)["angle_error_deg"]
+    learned = summary["eval"]["angle_error_deg"]
+    assert learned < LEARNED_FRACTION * identity, (learned, identity)
     assert np.isfinite(summary["episode_return_mean"])
