@@ -13,9 +13,10 @@ RUNS   ?= runs
 NAME   := $(basename $(notdir $(CONFIG)))
 # Each `make run` is a new run, $(RUNS)/<config name>-<date>-<time>; earlier runs are kept.
 RUN_ID ?= $(NAME)-$(shell date +%Y%m%d-%H%M%S)
-# The newest run of CONFIG that `make run` started (the timestamps sort as text).
-DIGITS := [0-9][0-9][0-9][0-9]
-LAST_RUN = $(notdir $(lastword $(sort $(wildcard $(RUNS)/$(NAME)-$(DIGITS)[0-9][0-9][0-9][0-9]-$(DIGITS)[0-9][0-9]))))
+# The newest run of CONFIG that `make run` started: <name>-YYYYmmdd-HHMMSS, which sorts as text.
+D := [0-9]
+STARTED = $(wildcard $(RUNS)/$(NAME)-$(D)$(D)$(D)$(D)$(D)$(D)$(D)$(D)-$(D)$(D)$(D)$(D)$(D)$(D))
+LAST_RUN = $(notdir $(lastword $(sort $(STARTED))))
 # pyproject.toml's requires-python.
 PY_SUPPORTED := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] < (3, 13))
 
