@@ -20,7 +20,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from services.config import ConfigError, RunConfig, load_config
+from services.config import ConfigError, RunConfig, describe_env_overrides, load_config
 
 __all__ = ["main"]
 
@@ -330,6 +330,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bpp`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
+    if overrides := describe_env_overrides(os.environ):
+        print(f"bpp: environment overrides: {', '.join(overrides)}", file=sys.stderr)
     _, run = COMMANDS[args.command]
     try:
         return run(args)

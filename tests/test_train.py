@@ -1,14 +1,25 @@
-"""Single-process training: determinism, resume, the CLI, and a short learning test."""
+"""Single-process training: determinism, resume, the CLI, ``make run``/``make resume``, and a
+short learning test."""
 
 import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from envs import WahbaBatch
+from services.actor import EnvGroup, evaluate
 from services.checkpoint import load_checkpoint
 from services.cli import main
 from services.config import ConfigError, validate_config
+from services.learner_service import EVAL_ACTOR_INDEX
 from services.train import train
 
 NET = {
@@ -19,18 +30,30 @@ NET = {
 #: Fields of a metrics record that measure time, not the run, and the learner's
 #: incarnation (one more after each resume).
 TIMING = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "incarnation")
-#: The learning test: targets within MAX_ANGLE degrees of the identity, TEST_STEPS env steps.
-MAX_ANGLE = 60.0
-TEST_STEPS = 2500
-SAC_TEST = {
+#: The learning test: Wahba over all of SO(3) (target angles up to MAX_ANGLE degrees),
+#: LEARN_STEPS env steps of one env with LEARN_MATCHES vector pairs, SAC with LEARN_SAC.
+MAX_ANGLE = 180.0
+LEARN_STEPS = 8000
+LEARN_MATCHES = 32
+#: One env, train_freq=1, gradient_steps=1: one gradient step per transition, whether
+#: SAC's schedule counts env steps or vector steps.
+LEARN_SAC = {
     "learning_rate": 1e-3,
-    "buffer_size": 5000,
+    "buffer_size": 20_000,
     "batch_size": 64,
     "learning_starts": 256,
+    "train_freq": 1,
+    "gradient_steps": 1,
     "n_critics": 1,
     "ent_coef": "auto_0.01",
-    "net": {**NET, "hidden": [32, 32]},
+    "net": {
+        "encoder": "pointnet",
+        "pointnet": {"conv_widths": [16, 32, 64], "head_widths": [64], "features_dim": 64},
+        "hidden": [64, 64],
+    },
 }
+#: The learned mode's mean angle error must be below this fraction of the identity's.
+LEARNED_FRACTION = 0.8
 
 
 def tiny(tmp_path, algo, run_id="run", **top):
@@ -120,21 +143,104 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make, for the README's commands")
+def test_make_resume_continues_an_interrupted_make_run(tmp_path):
+    """The README's recovery path: ``make run``, Ctrl-C after a checkpoint, ``make resume``."""
+    venv = Path(sys.executable).parent.parent
+    if not (venv / "bin" / "bpp").is_file():
+        pytest.skip(f"no bpp console script in {venv} (pip install -e . there)")
+    data = tiny(tmp_path, "sac", total_steps=10**6, checkpoint_every=32, eval_every=0)
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps(data.model_dump(mode="json")))  # JSON is YAML
+    runs = tmp_path / "runs"
+    # No stray config variables, and no flags of a `make test` this runs under.
+    inherited = ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")
+    env = {k: v for k, v in os.environ.items() if not k.upper().startswith("BPP_")}
+    env = {k: v for k, v in env.items() if k not in inherited}
+    # `-o setup`: the environment this test runs in is the set-up one.
+    make = ["make", "-s", "-o", "setup", f"VENV={venv}", f"CONFIG={config}", f"RUNS={runs}"]
+
+    nothing = subprocess.run([*make, "resume"], cwd=REPO, env=env, capture_output=True, text=True)
+    assert nothing.returncode != 0 and "no run of" in nothing.stderr
+
+    log = tmp_path / "make-run.log"
+    with log.open("w") as out:
+        run = subprocess.Popen(
+            [*make, "run"], cwd=REPO, env=env, stdout=out, stderr=out, start_new_session=True
+        )
+    try:
+        deadline = time.monotonic() + 120
+        while not list(runs.glob("tiny-*/checkpoints/latest")):
+            assert run.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            time.sleep(0.2)
+        os.killpg(run.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends
+        run.wait(timeout=60)
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait()
+    assert run.returncode != 0, log.read_text()
+    (run_dir,) = runs.glob("tiny-*")
+    _, meta = load_checkpoint(run_dir)
+    interrupted_at = meta["steps"]
+    assert 32 <= interrupted_at < 10**6
+    # An older run of the same config: `make resume` must pick the newest.
+    (runs / "tiny-20000101-000000").mkdir()
+
+    target = interrupted_at + 48
+    resumed = subprocess.run(
+        [*make, "resume"],
+        cwd=REPO,
+        env={**env, "BPP_TOTAL_STEPS": str(target)},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"environment overrides: total_steps={target} (BPP_TOTAL_STEPS)" in resumed.stderr
+    assert f"done: {target} env steps" in resumed.stdout
+    assert f"run directory: {run_dir}" in resumed.stdout
+    steps = [r["step"] for r in records(run_dir) if r["kind"] == "train"]
+    assert steps == list(range(16, target + 1, 16))  # cut back to the checkpoint, then continued
+
+
+class IdentityPolicy(torch.nn.Module):
+    """Acts with the identity rotation whatever it observes."""
+
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        action = torch.zeros(obs.shape[0], 4)
+        action[:, 0] = 1.0
+        return action
+
+
 @pytest.mark.slow
-def test_sac_bpp_on_wahba_beats_a_random_policy(tmp_path):
-    """A uniform random rotation scores E[-8 (1 - (q . q*)^2)] = -8 (1 - 1/4) = -6, since
-    (q . q*)^2 ~ Beta(1/2, 3/2) for q uniform on S^3. With targets within MAX_ANGLE of the
-    identity, a policy that has learned anything scores far above that."""
+def test_sac_bpp_on_wahba_reads_its_observations(tmp_path):
+    """The mode's mean angle error must be well below the best a blind policy can do.
+
+    The targets' axes are uniform and their angles uniform on [0, MAX_ANGLE], so a policy that
+    ignores its observation does best with the identity, whose error is each target's own
+    angle (mean MAX_ANGLE / 2). A uniformly random action errs by pi/2 + 2/pi (126.5 degrees).
+    Passing needs mode actions that depend on the observed vector pairs.
+    """
     torch.set_num_threads(1)
     config = tiny(
         tmp_path,
         "sac",
-        total_steps=TEST_STEPS,
+        total_steps=LEARN_STEPS,
         eval_every=0,
         eval_episodes=500,
-        env={"num_envs": 8, "wahba": {"n_matches": 8, "max_angle_deg": MAX_ANGLE}},
-        sac=SAC_TEST,
+        env={"num_envs": 1, "wahba": {"n_matches": LEARN_MATCHES, "max_angle_deg": MAX_ANGLE}},
+        sac=LEARN_SAC,
     )
     summary = train(config)
-    assert summary["eval"]["return_mean"] > -3.0, summary
+    episodes = EnvGroup(
+        WahbaBatch(config.eval_episodes, config.env.wahba), config.seed, EVAL_ACTOR_INDEX
+    )
+    identity = evaluate(IdentityPolicy(), episodes, config.eval_episodes)["angle_error_deg"]
+    learned = summary["eval"]["angle_error_deg"]
+    assert learned < LEARNED_FRACTION * identity, (learned, identity)
     assert np.isfinite(summary["episode_return_mean"])
