@@ -47,6 +47,7 @@ import torch
 from timing import best_block_times
 
 from bpp.algos.buffers import ReplayBuffer
+from services.config import load_config
 from services.messages import TransitionBatch
 from services.wire import TransitionSpec, WireError, decode_transitions, encode_transitions
 
@@ -374,6 +375,364 @@ def zenoh_rows(ws: dict[str, Workload], count: int, trials: int) -> list[list[st
     return rows
 
 
+# ---- actor efficiency and weight broadcast ---------------------------------------------------
+#: The two runs these sections measure: (label, config).
+ACTOR_RUNS = (
+    ("Wahba SAC-BPP", "configs/wahba_sac_bpp.yaml"),
+    ("PickCube-v1 SAC-BPP", "configs/pickcube_sac_bpp.yaml"),
+)
+LEARNER_CORE, ACTOR_CORE = 0, 1
+
+
+def pinned(core: int) -> Callable[[], None]:
+    """A ``preexec_fn`` that pins the child (and every thread it starts) to ``core``."""
+    return lambda: os.sched_setaffinity(0, {core})
+
+
+def service_overrides(endpoint: str, out: pathlib.Path, run_id: str) -> list[str]:
+    return [
+        "transport.mode=client",
+        f"transport.connect=[{endpoint}]",
+        f"output_dir={out}",
+        f"run_id={run_id}",
+        "progress=false",
+    ]
+
+
+def timed_learner(config_path: str, overrides: list[str], seconds: float, result: str) -> None:
+    """Worker: a :class:`LearnerService` that notes when each published version left it.
+
+    Trains for ``seconds`` (or until SIGTERM), then writes ``{"published": [[version, t_ns]]}``
+    (``time.monotonic_ns``, the same clock in every process of the host) to ``result``.
+    """
+    import json
+
+    from services.learner_service import LearnerService
+    from services.process import service_process
+    from services.transport import ZenohTransport
+
+    class TimedLearnerService(LearnerService):
+        def __init__(self, *a, **k) -> None:
+            self.published: list[tuple[int, int]] = []
+            super().__init__(*a, **k)
+
+        def train_due(self, max_updates: int = 64) -> int:
+            return super().train_due(max_updates=1)  # a publish after every update
+
+        def publish_weights(self) -> bool:
+            t = time.monotonic_ns()  # before the encode: it is part of the broadcast
+            if super().publish_weights():
+                self.published.append((self.learner.version, t))
+                return True
+            return False
+
+    config = load_config(config_path, overrides)
+    stop = service_process("learner", config.threads)
+    timer = threading.Timer(seconds, stop.set)
+    timer.daemon = True
+    timer.start()
+    transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
+    try:
+        service = TimedLearnerService(config, transport, overwrite=True)
+        service.run(stop)
+        metrics = service.metrics()
+        service.close()
+    finally:
+        transport.close()
+    summary = {k: metrics[k] for k in ("updates_per_s", "env_steps_per_s", "dropped/queue")}
+    pathlib.Path(result).write_text(json.dumps({"published": service.published, **summary}))
+
+
+def timed_actor(
+    config_path: str, overrides: list[str], warmup: float, seconds: float, result: str
+) -> None:
+    """Worker: an :class:`ActorService` running its own loop (``run``) over Zenoh.
+
+    Once it acts with trained weights (version > 0) and ``warmup`` seconds more
+    have passed, counts env steps for ``seconds``. Notes, per weights version,
+    when it was decoded (``received``) and when the first action was computed
+    with it (``acted``), in ``time.monotonic_ns``. Writes JSON to ``result``.
+    """
+    import json
+
+    from services.actor_service import ActorService
+    from services.process import service_process
+    from services.transport import ZenohTransport
+
+    class TimedActorService(ActorService):
+        def __init__(self, *a, **k) -> None:
+            self.received: dict[int, int] = {}
+            self.acted: dict[int, int] = {}
+            super().__init__(*a, **k)
+            act = self.actor._policy_actions
+
+            def timed_act(obs: np.ndarray):
+                out = act(obs)
+                self.acted.setdefault(self.actor.version, time.monotonic_ns())
+                return out
+
+            self.actor._policy_actions = timed_act
+
+        def _on_weights(self, payload: bytes) -> None:
+            super()._on_weights(payload)
+            with self._lock:
+                if self._latest is not None:
+                    self.received.setdefault(self._latest.version, time.monotonic_ns())
+
+    config = load_config(config_path, overrides)
+    stop = service_process("actor0", config.actor.threads)
+    transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
+    service = TimedActorService(config, transport, 0)
+    loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    loop.start()
+    try:
+        deadline = time.monotonic() + 300
+        while service.actor.version <= 0:
+            if time.monotonic() > deadline or not loop.is_alive():
+                raise SystemExit("actor: no trained weights within 300 s")
+            time.sleep(0.05)
+        time.sleep(warmup)
+        s0, t0, w0 = service.actor.steps, time.perf_counter(), time.monotonic_ns()
+        time.sleep(seconds)
+        s1, t1, w1 = service.actor.steps, time.perf_counter(), time.monotonic_ns()
+    finally:
+        stop.set()
+        loop.join(30)
+        metrics = service.metrics()
+        service.close()
+        transport.close()
+    out = {
+        "rate": (s1 - s0) / (t1 - t0),
+        "window": [w0, w1],
+        "batch_steps": service.steps_per_batch * service.actor.n_envs,
+        "received": service.received,
+        "acted": service.acted,
+        "dropped_outbox": metrics.get("dropped/outbox", 0.0),
+    }
+    pathlib.Path(result).write_text(json.dumps(out))
+
+
+def actor_alone(config_path: str, seconds: float, result: str) -> None:
+    """Worker: ``Actor.collect(actor.steps_per_batch)`` in a loop, no transport, one thread.
+
+    The same envs and policy as the service's actor 0, acting with the policy
+    (weights packed from its own initial parameters, version 1). Writes
+    ``{"rate": env steps/s}`` to ``result``.
+    """
+    import json
+
+    from services.actor import Actor
+    from services.messages import to_flat
+
+    torch.set_num_threads(1)
+    config = load_config(config_path, [])
+    actor = Actor(config, 0, actor_id="actor0")
+    actor.load_weights(to_flat(actor.policy.state_dict(), 1))
+    k = config.actor.steps_per_batch
+    for _ in range(2):
+        actor.collect(k)
+    s0, t0 = actor.steps, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        actor.collect(k)
+    rate = (actor.steps - s0) / (time.perf_counter() - t0)
+    actor.close()
+    pathlib.Path(result).write_text(json.dumps({"rate": rate}))
+
+
+#: How a worker starts: from the repository root, so that ``envs`` is the package and not
+#: ``benchmarks/envs.py``, with this module found through ``PYTHONPATH`` (:func:`worker_env`).
+WORKER = ("-c", "import sys, service; service.run_worker(sys.argv[1:])")
+
+
+def worker_env() -> dict[str, str]:
+    path = os.pathsep.join([str(REPO), str(REPO / "benchmarks"), os.environ.get("PYTHONPATH", "")])
+    return {**os.environ, "PYTHONPATH": path}
+
+
+def worker(args: list[str], core: int, result: pathlib.Path, timeout: float) -> dict:
+    """Run ``benchmarks/service.py --worker ...`` pinned to ``core``; its JSON result."""
+    import json
+
+    command = [sys.executable, *WORKER, *args, str(result)]
+    subprocess.run(
+        command,
+        cwd=REPO,
+        env=worker_env(),
+        preexec_fn=pinned(core),
+        check=True,
+        timeout=timeout,
+        stdout=subprocess.DEVNULL,
+    )
+    return json.loads(result.read_text())
+
+
+def stop_group(proc: subprocess.Popen, grace: float) -> None:
+    """SIGTERM ``proc``'s process group, SIGKILL after ``grace`` seconds."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, 15)
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+
+
+def service_run(config: str, seconds: float, alone_s: float, out: pathlib.Path) -> dict:
+    """Actor alone, then router + learner (core 0) + actor service (core 1), then alone again.
+
+    Returns the alone rates, the service actor's rate and the broadcast timestamps.
+    """
+    import json
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_id = "bench-" + pathlib.Path(config).stem.replace("_", "-")
+    sets = service_overrides(endpoint, out, run_id)
+    alone = [worker(["alone", config, str(alone_s)], ACTOR_CORE, out / "a0.json", 600)["rate"]]
+    cli = [sys.executable, "-m", "services.cli"]
+    started: list[subprocess.Popen] = []
+    log = (out / f"{run_id}.log").open("w")
+    try:
+        for command in (
+            [*cli, "router", "--listen", endpoint],
+            [
+                sys.executable,
+                *WORKER,
+                "learner",
+                config,
+                json.dumps(sets),
+                str(seconds + 600),
+                str(out / "learner.json"),
+            ],
+        ):
+            started.append(
+                subprocess.Popen(
+                    command,
+                    cwd=REPO,
+                    env=worker_env(),
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                    preexec_fn=pinned(LEARNER_CORE),
+                )
+            )
+        actor = worker(
+            ["actor", config, json.dumps(sets), "5", str(seconds)], ACTOR_CORE, out / "s.json", 900
+        )
+        stop_group(started[1], 60)  # the learner writes its timestamps on SIGTERM
+    finally:
+        for proc in reversed(started):
+            stop_group(proc, 10)
+        log.close()
+    learner = json.loads((out / "learner.json").read_text())
+    alone.append(worker(["alone", config, str(alone_s)], ACTOR_CORE, out / "a1.json", 600)["rate"])
+    return {"alone": alone, "actor": actor, "learner": learner}
+
+
+def broadcast_latencies(run: dict) -> dict[str, np.ndarray]:
+    """Milliseconds from the publish of each version ``v`` in the measuring window until the
+    actor had decoded (``received``) and until it first acted (``acted``) with ``v`` or a
+    newer version: the actor skips versions superseded before it gets to them."""
+
+    def first_at_least(times: dict[str, int], v: int) -> float:
+        later = [t for u, t in times.items() if int(u) >= v]
+        return min(later) if later else math.nan
+
+    w0, w1 = run["actor"]["window"]
+    published = [
+        (int(v), t) for v, t in run["learner"]["published"] if w0 <= t <= w1 - 1e9 and v > 0
+    ]
+    out = {}
+    for key in ("received", "acted"):
+        times = run["actor"][key]
+        out[key] = np.array([(first_at_least(times, v) - t) / 1e6 for v, t in published])
+        out[key] = out[key][np.isfinite(out[key])]
+    out["published"] = np.array(len(published))
+    out["versions_acted"] = np.array(sum(w0 <= t <= w1 for t in run["actor"]["acted"].values()))
+    return out
+
+
+def actor_runs(args: argparse.Namespace) -> dict[str, dict]:
+    """Each of :data:`ACTOR_RUNS` measured once, shared by the two sections that report it."""
+    import tempfile
+
+    if not hasattr(args, "_actor_runs"):
+        args._actor_runs = {}
+        for label, config in ACTOR_RUNS:
+            out = pathlib.Path(tempfile.mkdtemp(prefix="bpp-actor-"))
+            args._actor_runs[label] = service_run(
+                config, args.actor_seconds, args.alone_seconds, out
+            )
+    return args._actor_runs
+
+
+# ---- end to end ----------------------------------------------------------------------------
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def last_records(metrics: pathlib.Path) -> dict[str, dict]:
+    """The last ``train`` and ``eval`` records of a run's ``metrics.jsonl``."""
+    import json
+
+    last: dict[str, dict] = {}
+    for line in metrics.read_text().splitlines():
+        record = json.loads(line)
+        last[record["kind"]] = record
+    return last
+
+
+def e2e_run(
+    mode: str, config: str, seed: int, out: pathlib.Path, total_steps: int | None, timeout: float
+) -> dict[str, float]:
+    """One run of ``bpp train`` (``mode == "train"``) or ``bpp launch --actors N``
+    (``mode == "launch N"``) in its own process group; wall seconds and its last records.
+
+    The run is killed (its whole process group) if it outlives ``timeout``.
+    """
+    run_id = f"e2e-{mode.replace(' ', '')}-s{seed}"
+    command = [sys.executable, "-m", "services.cli"]
+    if mode == "train":
+        command += ["train"]
+    else:
+        command += ["launch", "--actors", mode.split()[1], "--router"]
+        command += [f"tcp/127.0.0.1:{free_port()}"]
+    command += ["--config", config, "--overwrite"]
+    sets = [f"seed={seed}", f"run_id={run_id}", f"output_dir={out}", "progress=false"]
+    if total_steps is not None:
+        sets.append(f"total_steps={total_steps}")
+    for s in sets:
+        command += ["--set", s]
+    log = (out / f"{run_id}.log").open("w")
+    start = time.perf_counter()
+    proc = subprocess.Popen(
+        command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    try:
+        status = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, 15)  # the launcher stops its children in order
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+        raise RuntimeError(f"{run_id} ran past {timeout:.0f} s; see {log.name}") from None
+    finally:
+        log.close()
+    wall = time.perf_counter() - start
+    if status != 0:
+        raise RuntimeError(f"{run_id} exited with {status}; see {log.name}")
+    last = last_records(out / run_id / "metrics.jsonl")
+    starts = load_config(REPO / config).sac.learning_starts
+    final = last["eval"]  # SAC's version counts its updates
+    return {
+        "wall": wall,
+        "eval": final["return_mean"],
+        "eval_step": final["step"],
+        "steps_per_s": last["train"]["env_steps_per_s"],
+        "replay_ratio": final["version"] / max(final["step"] - starts, 1),
+    }
+
+
 # ---- output ------------------------------------------------------------------------------
 def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -416,23 +775,170 @@ def zenoh_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
     return title + "\n\n" + table(header, rows)
 
 
+@section("e2e")
+def e2e_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
+    import tempfile
+
+    config = "configs/wahba_sac_bpp.yaml"
+    out = pathlib.Path(args.e2e_dir or tempfile.mkdtemp(prefix="bpp-e2e-"))
+    out.mkdir(parents=True, exist_ok=True)
+    steps = args.e2e_steps
+    rows = []
+    results: dict[str, list[dict[str, float]]] = {}
+    runs = [(m, s) for s in range(args.e2e_seeds) for m in ("train", "launch 1")]
+    runs += [("launch 2", 0)] if args.e2e_actors2 else []
+    for mode, seed in runs:  # interleaved, so slow spells of the machine hit both
+        r = e2e_run(mode, config, seed, out, steps, args.e2e_timeout)
+        results.setdefault(mode, []).append(r)
+        rows.append(
+            [
+                f"`bpp {mode.replace(' ', ' --actors ')}`",
+                str(seed),
+                f"{r['eval']:.3f} (step {r['eval_step']})",
+                f"{r['wall']:.0f}",
+                f"{r['eval_step'] / r['wall']:.0f}",
+                f"{r['steps_per_s']:.0f}",
+                f"{r['replay_ratio']:.2f}",
+            ]
+        )
+        print(" | ".join(rows[-1]), file=sys.stderr, flush=True)
+    for mode, rs in results.items():
+        if len(rs) > 1:
+            ev, wall = [r["eval"] for r in rs], [r["wall"] for r in rs]
+            rows.append(
+                [
+                    f"`bpp {mode.replace(' ', ' --actors ')}`",
+                    "mean",
+                    f"{np.mean(ev):.3f} ± {np.std(ev):.3f}",
+                    f"{np.mean(wall):.0f}",
+                    f"{np.mean([r['eval_step'] / r['wall'] for r in rs]):.0f}",
+                    f"{np.mean([r['steps_per_s'] for r in rs]):.0f}",
+                    "",
+                ]
+            )
+    header = [
+        "run",
+        "seed",
+        "final eval return_mean",
+        "wall s",
+        "env steps / wall s",
+        "env_steps_per_s (last train record)",
+        "replay ratio (final)",
+    ]
+    title = f"### End to end: {config}, total_steps={steps or 'as configured'}"
+    return title + f" (runs in {out})\n\n" + table(header, rows)
+
+
+@section("actor")
+def actor_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
+    rows = []
+    for label, run in actor_runs(args).items():
+        alone = float(np.mean(run["alone"]))
+        rate = run["actor"]["rate"]
+        rows.append(
+            [
+                label,
+                " / ".join(f"{a:.0f}" for a in run["alone"]),
+                f"{rate:.0f}",
+                f"{rate / alone:.2f}",
+                f"{run['learner']['updates_per_s']:.0f}",
+                f"{run['actor']['dropped_outbox']:.0f}",
+            ]
+        )
+    header = [
+        "run",
+        "alone env steps/s (before / after)",
+        "in service env steps/s",
+        "service / alone",
+        "learner updates/s",
+        "outbox drops",
+    ]
+    title = (
+        f"### Actor efficiency (learner + router pinned to core {LEARNER_CORE}, actor to core "
+        f"{ACTOR_CORE}; {args.actor_seconds:.0f} s in service, {args.alone_seconds:.0f} s alone)"
+    )
+    return title + "\n\n" + table(header, rows)
+
+
+@section("broadcast")
+def broadcast_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
+    rows = []
+    for label, run in actor_runs(args).items():
+        lat = broadcast_latencies(run)
+        rec, act = lat["received"], lat["acted"]
+        rows.append(
+            [
+                label,
+                f"{int(lat['published'])} / {int(lat['versions_acted'])}",
+                f"{np.percentile(rec, 50):.1f}",
+                f"{np.percentile(rec, 99):.1f}",
+                f"{np.percentile(act, 50):.1f}",
+                f"{np.percentile(act, 99):.1f}",
+                f"{run['actor']['batch_steps'] / run['actor']['rate'] * 1e3:.0f}",
+            ]
+        )
+    header = [
+        "policy",
+        "versions published / acted with (in window)",
+        "to decoded p50 ms",
+        "to decoded p99 ms",
+        "to acting p50 ms",
+        "to acting p99 ms",
+        "one batch ms",
+    ]
+    title = "### Weight broadcast latency (loopback, through the router; same runs as above)"
+    return title + "\n\n" + table(header, rows)
+
+
+def run_worker(argv: list[str]) -> None:
+    import json
+
+    kind, config, *rest = argv
+    if kind == "alone":
+        actor_alone(config, float(rest[0]), rest[1])
+    elif kind == "learner":
+        timed_learner(config, json.loads(rest[0]), float(rest[1]), rest[2])
+    elif kind == "actor":
+        timed_actor(config, json.loads(rest[0]), float(rest[1]), float(rest[2]), rest[3])
+    else:
+        raise SystemExit(f"unknown worker {kind!r}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--messages", type=int, default=3000, help="messages per Zenoh run")
     parser.add_argument("--trials", type=int, default=3, help="Zenoh runs per variant")
     parser.add_argument("--skip-zenoh", action="store_true", help="ingest only")
+    parser.add_argument("--only", nargs="+", metavar="SECTION", help="run only these sections")
+    parser.add_argument("--e2e-seeds", type=int, default=3, help="seeds of each end-to-end run")
+    parser.add_argument("--e2e-steps", type=int, default=None, help="total_steps (default: config)")
+    parser.add_argument("--e2e-timeout", type=float, default=3600, help="seconds per run")
+    parser.add_argument("--e2e-dir", default=None, help="run directories (default: a temp dir)")
+    parser.add_argument(
+        "--no-e2e-actors2", dest="e2e_actors2", action="store_false", help="skip --actors 2"
+    )
     parser.add_argument("--obs", type=int, default=None, help="PickCube obs size (default: read)")
     parser.add_argument(
         "--publish", nargs=2, metavar=("WORKLOAD", "VARIANT"), help=argparse.SUPPRESS
     )
     parser.add_argument("--connect", help=argparse.SUPPRESS)
+    parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    parser.add_argument("--actor-seconds", type=float, default=30, help="service actor window")
+    parser.add_argument("--alone-seconds", type=float, default=15, help="alone actor window")
     args = parser.parse_args(argv)
+    if args.worker:
+        run_worker(args.worker)
+        return
     if args.publish:
         publish(*args.publish, args.connect, args.messages, args.obs)
         return
-    obs = (args.obs,) if args.obs else pickcube_obs_shape()
+    names = args.only or [n for n in SECTIONS if not (args.skip_zenoh and n == "zenoh")]
+    unknown = sorted(set(names) - set(SECTIONS))
+    if unknown:
+        parser.error(f"unknown sections {unknown}; sections: {', '.join(SECTIONS)}")
+    needs_obs = {"ingest", "zenoh"} & set(names)
+    obs = (args.obs,) if args.obs else pickcube_obs_shape() if needs_obs else (1,)
     ws = workloads(obs)
-    names = [n for n in SECTIONS if not (args.skip_zenoh and n == "zenoh")]
     for name in names:
         print(SECTIONS[name](args, ws), end="\n\n", flush=True)
 
