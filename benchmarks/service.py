@@ -47,7 +47,6 @@ import torch
 from timing import best_block_times
 
 from bpp.algos.buffers import ReplayBuffer
-from services.config import load_config
 from services.messages import TransitionBatch
 from services.wire import TransitionSpec, WireError, decode_transitions, encode_transitions
 
@@ -407,6 +406,7 @@ def timed_learner(config_path: str, overrides: list[str], seconds: float, result
     """
     import json
 
+    from services.config import load_config
     from services.learner_service import LearnerService
     from services.process import service_process
     from services.transport import ZenohTransport
@@ -456,6 +456,7 @@ def timed_actor(
     import json
 
     from services.actor_service import ActorService
+    from services.config import load_config
     from services.process import service_process
     from services.transport import ZenohTransport
 
@@ -522,6 +523,7 @@ def actor_alone(config_path: str, seconds: float, result: str) -> None:
     import json
 
     from services.actor import Actor
+    from services.config import load_config
     from services.messages import to_flat
 
     torch.set_num_threads(1)
@@ -665,6 +667,73 @@ def actor_runs(args: argparse.Namespace) -> dict[str, dict]:
     return args._actor_runs
 
 
+#: The learners the scale section times: (label, config).
+SCALE_RUNS = (
+    ("Wahba SAC-BPP", "configs/wahba_sac_bpp.yaml"),
+    ("PickCube-v1 SAC-BPP", "configs/pickcube_sac_bpp.yaml"),
+    ("Wahba PPO-BPP", "configs/wahba_ppo_bpp.yaml"),
+    ("PickCube-v1 PPO-BPP", "configs/pickcube_ppo_bpp.yaml"),
+)
+
+
+def learner_rate(config_path: str, seconds: float, result: str) -> None:
+    """Worker: env steps per second one learner (CPU, one thread) can train on.
+
+    SAC: gradient steps per second on a replay buffer filled by an actor of the
+    run (the learner's own loop, ``train_step(max_updates=64)``), divided by
+    the schedule's updates per transition (measured: updates due per
+    transition received). PPO: a full rollout (``n_steps * num_envs``
+    samples, collected by an actor at version 0) over the time of its
+    ``train_step`` (``n_epochs`` passes); the second of two rollouts counts.
+    Also the actor's env steps/s while collecting, for reference. Writes JSON.
+    """
+    import json
+
+    from services.actor import Actor
+    from services.config import load_config
+    from services.learner import Learner
+    from services.messages import to_flat
+
+    torch.set_num_threads(1)
+    config = load_config(config_path, ["learner.device=cpu"])
+    actor = Actor(config, 0, actor_id="actor0")
+    learner = Learner(config, actor.obs_shape, actor.action_space, n_envs=actor.n_envs)
+    clock = time.perf_counter
+    if config.algo == "sac":
+        actor.load_weights(to_flat(actor.policy.state_dict(), 1))
+        t0 = clock()
+        while learner.transitions_received < config.sac.learning_starts + 4096:
+            learner.ingest(actor.collect(config.actor.steps_per_batch))
+        actor_rate = actor.steps / (clock() - t0)
+        due = learner.algo.updates_due
+        per_transition = due / (learner.transitions_received - config.sac.learning_starts)
+        learner.train_step(max_updates=16)  # warm-up
+        done, t0 = learner.algo.n_updates, clock()
+        while clock() - t0 < seconds and learner.algo.updates_due > 0:
+            learner.train_step(max_updates=64)
+        updates_per_s = (learner.algo.n_updates - done) / (clock() - t0)
+        out = {"updates_per_s": updates_per_s, "per_transition": per_transition}
+        out["rate"] = updates_per_s / per_transition
+    else:
+        times = []
+        t_collect = 0.0
+        for version in range(2):
+            actor.load_weights(to_flat(actor.policy.state_dict(), version))
+            t0 = clock()
+            learner.ingest(actor.collect(config.ppo.n_steps))
+            t_collect += clock() - t0
+            t0 = clock()
+            if learner.train_step() is None:
+                raise RuntimeError("PPO: the rollout was not full after one segment")
+            times.append(clock() - t0)
+        rollout = config.ppo.n_steps * actor.n_envs
+        actor_rate = 2 * rollout / t_collect
+        out = {"rollout": rollout, "train_s": times[-1], "rate": rollout / times[-1]}
+    out["actor_rate"] = actor_rate
+    actor.close()
+    pathlib.Path(result).write_text(json.dumps(out))
+
+
 # ---- end to end ----------------------------------------------------------------------------
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -722,7 +791,9 @@ def e2e_run(
     if status != 0:
         raise RuntimeError(f"{run_id} exited with {status}; see {log.name}")
     last = last_records(out / run_id / "metrics.jsonl")
-    starts = load_config(REPO / config).sac.learning_starts
+    import yaml  # the run's own config.yaml: this process cannot import ``envs`` (see WORKER)
+
+    starts = yaml.safe_load((out / run_id / "config.yaml").read_text())["sac"]["learning_starts"]
     final = last["eval"]  # SAC's version counts its updates
     return {
         "wall": wall,
@@ -890,12 +961,42 @@ def broadcast_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
     return title + "\n\n" + table(header, rows)
 
 
+@section("scale")
+def scale_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
+    import tempfile
+
+    out = pathlib.Path(tempfile.mkdtemp(prefix="bpp-scale-"))
+    rows, lines = [], []
+    for i, (label, config) in enumerate(SCALE_RUNS):
+        r = worker(
+            ["learner-rate", config, str(args.scale_seconds)], LEARNER_CORE, out / f"{i}.json", 900
+        )
+        n = r["rate"] / r["actor_rate"]
+        if "updates_per_s" in r:
+            how = f"{r['updates_per_s']:.0f} updates/s / {r['per_transition']:.2f} updates per step"
+        else:
+            how = f"{r['rollout']} samples / {r['train_s']:.2f} s per rollout"
+        rows.append([label, how, f"{r['rate']:.0f}", f"{r['actor_rate']:.0f}", f"{n:.2f}"])
+        lines.append(f"- {label}: actors = {r['rate']:.0f} / {r['actor_rate']:.0f} = {n:.2f}")
+    header = [
+        "run",
+        "learner (one core)",
+        "env steps/s the learner trains on",
+        "env steps/s of one actor (alone)",
+        "actors one learner takes",
+    ]
+    title = "### Scale on paper: actors per learner (learner on one core, CPU)"
+    return title + "\n\n" + table(header, rows) + "\n\n" + "\n".join(lines)
+
+
 def run_worker(argv: list[str]) -> None:
     import json
 
     kind, config, *rest = argv
     if kind == "alone":
         actor_alone(config, float(rest[0]), rest[1])
+    elif kind == "learner-rate":
+        learner_rate(config, float(rest[0]), rest[1])
     elif kind == "learner":
         timed_learner(config, json.loads(rest[0]), float(rest[1]), rest[2])
     elif kind == "actor":
@@ -924,6 +1025,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--connect", help=argparse.SUPPRESS)
     parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("--actor-seconds", type=float, default=30, help="service actor window")
+    parser.add_argument("--scale-seconds", type=float, default=15, help="SAC learner timing")
     parser.add_argument("--alone-seconds", type=float, default=15, help="alone actor window")
     args = parser.parse_args(argv)
     if args.worker:
