@@ -443,15 +443,17 @@ def timed_learner(config_path: str, overrides: list[str], seconds: float, result
     pathlib.Path(result).write_text(json.dumps({"published": service.published, **summary}))
 
 
-def timed_actor(
-    config_path: str, overrides: list[str], warmup: float, seconds: float, result: str
-) -> None:
-    """Worker: an :class:`ActorService` running its own loop (``run``) over Zenoh.
+def timed_actor(config_path: str, overrides: list[str], warmup: float, result: str) -> None:
+    """Worker: an :class:`ActorService` over Zenoh, stepping in windows its parent asks for.
 
-    Once it acts with trained weights (version > 0) and ``warmup`` seconds more
-    have passed, counts env steps for ``seconds``. Notes, per weights version,
-    when it was decoded (``received``) and when the first action was computed
-    with it (``acted``), in ``time.monotonic_ns``. Writes JSON to ``result``.
+    Its loop is ``ActorService.run``'s for a training actor (``step``, then
+    ``publish_metrics``), paused between windows. It prints ``ready`` once it
+    acts with trained weights (version > 0) and ``warmup`` seconds more have
+    passed; then each stdin line ``run S`` steps for ``S`` seconds and prints
+    ``{"rate": env steps/s, "window": [t0, t1]}``; ``quit`` ends it. Notes, per
+    weights version, when it was decoded (``received``) and when the first
+    action was computed with it (``acted``), in ``time.monotonic_ns`` (one
+    clock for every process of the host); writes them to ``result`` at the end.
     """
     import json
 
@@ -484,27 +486,53 @@ def timed_actor(
     stop = service_process("actor0", config.actor.threads)
     transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
     service = TimedActorService(config, transport, 0)
-    loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
-    loop.start()
-    try:
-        deadline = time.monotonic() + 300
-        while service.actor.version <= 0:
-            if time.monotonic() > deadline or not loop.is_alive():
-                raise SystemExit("actor: no trained weights within 300 s")
-            time.sleep(0.05)
-        time.sleep(warmup)
+    go, idle = threading.Event(), threading.Event()
+
+    def loop() -> None:
+        if not service.wait_for_weights(stop):
+            return
+        while not stop.is_set():
+            if not go.is_set():
+                idle.set()
+                go.wait(0.05)
+                continue
+            idle.clear()
+            if service.step() is None:
+                stop.wait(0.002)
+            service.publish_metrics(config.learner.metrics_every_s)
+
+    def window(seconds: float) -> dict:
+        go.set()
         s0, t0, w0 = service.actor.steps, time.perf_counter(), time.monotonic_ns()
         time.sleep(seconds)
         s1, t1, w1 = service.actor.steps, time.perf_counter(), time.monotonic_ns()
+        go.clear()
+        idle.wait(60)
+        return {"rate": (s1 - s0) / (t1 - t0), "window": [w0, w1]}
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    try:
+        go.set()
+        deadline = time.monotonic() + 300
+        while service.actor.version <= 0:
+            if time.monotonic() > deadline or not thread.is_alive():
+                raise SystemExit("actor: no trained weights within 300 s")
+            time.sleep(0.05)
+        window(warmup)
+        print("ready", flush=True)
+        for line in sys.stdin:
+            command = line.split()
+            if command[0] == "quit":
+                break
+            print(json.dumps(window(float(command[1]))), flush=True)
     finally:
         stop.set()
-        loop.join(30)
+        thread.join(30)
         metrics = service.metrics()
         service.close()
         transport.close()
     out = {
-        "rate": (s1 - s0) / (t1 - t0),
-        "window": [w0, w1],
         "batch_steps": service.steps_per_batch * service.actor.n_envs,
         "received": service.received,
         "acted": service.acted,
@@ -579,55 +607,79 @@ def stop_group(proc: subprocess.Popen, grace: float) -> None:
             proc.wait()
 
 
-def service_run(config: str, seconds: float, alone_s: float, out: pathlib.Path) -> dict:
-    """Actor alone, then router + learner (core 0) + actor service (core 1), then alone again.
+def reply(proc: subprocess.Popen) -> str:
+    """The actor worker's next answer: ``ready`` or a JSON line (a simulator may print too)."""
+    for line in proc.stdout:
+        if line.startswith(("ready", "{")):
+            return line.strip()
+    return ""
 
-    Returns the alone rates, the service actor's rate and the broadcast timestamps.
+
+def service_run(
+    config: str, rounds: int, seconds: float, out: pathlib.Path
+) -> dict[str, list | dict]:
+    """Router + learner (core 0, training throughout) and an actor service (core 1); then
+    ``rounds`` times: the actor alone (its own process, core 1, ``seconds``) and a window of
+    the service's actor (``seconds``); and the actor alone once more.
+
+    Returns the alone and service rates, the service windows, and the broadcast timestamps.
     """
     import json
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_id = "bench-" + pathlib.Path(config).stem.replace("_", "-")
     sets = service_overrides(endpoint, out, run_id)
-    alone = [worker(["alone", config, str(alone_s)], ACTOR_CORE, out / "a0.json", 600)["rate"]]
-    cli = [sys.executable, "-m", "services.cli"]
     started: list[subprocess.Popen] = []
     log = (out / f"{run_id}.log").open("w")
-    try:
-        for command in (
-            [*cli, "router", "--listen", endpoint],
-            [
-                sys.executable,
-                *WORKER,
-                "learner",
-                config,
-                json.dumps(sets),
-                str(seconds + 600),
-                str(out / "learner.json"),
-            ],
-        ):
-            started.append(
-                subprocess.Popen(
-                    command,
-                    cwd=REPO,
-                    env=worker_env(),
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                    preexec_fn=pinned(LEARNER_CORE),
-                )
-            )
-        actor = worker(
-            ["actor", config, json.dumps(sets), "5", str(seconds)], ACTOR_CORE, out / "s.json", 900
+    alone, service = [], []
+
+    def spawn(command: list[str], core: int, **kw) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, *command],
+            cwd=REPO,
+            env=worker_env(),
+            stderr=log,
+            start_new_session=True,
+            preexec_fn=pinned(core),
+            **kw,
         )
+        started.append(proc)
+        return proc
+
+    def alone_rate(i: int) -> float:
+        command = ["alone", config, str(seconds)]
+        return worker(command, ACTOR_CORE, out / f"alone{i}.json", 600)["rate"]
+
+    try:
+        spawn(["-m", "services.cli", "router", "--listen", endpoint], LEARNER_CORE, stdout=log)
+        learner_cmd = [*WORKER, "learner", config, json.dumps(sets), "3600"]
+        spawn([*learner_cmd, str(out / "learner.json")], LEARNER_CORE, stdout=log)
+        actor_cmd = [*WORKER, "actor", config, json.dumps(sets), "5", str(out / "actor.json")]
+        actor = spawn(
+            actor_cmd, ACTOR_CORE, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        if reply(actor) != "ready":
+            raise RuntimeError(f"the actor service did not start; see {log.name}")
+        for i in range(rounds):
+            alone.append(alone_rate(i))
+            actor.stdin.write(f"run {seconds}\n")
+            actor.stdin.flush()
+            service.append(json.loads(reply(actor)))
+        alone.append(alone_rate(rounds))
+        actor.stdin.write("quit\n")
+        actor.stdin.flush()
+        actor.wait(60)
         stop_group(started[1], 60)  # the learner writes its timestamps on SIGTERM
     finally:
         for proc in reversed(started):
             stop_group(proc, 10)
         log.close()
-    learner = json.loads((out / "learner.json").read_text())
-    alone.append(worker(["alone", config, str(alone_s)], ACTOR_CORE, out / "a1.json", 600)["rate"])
-    return {"alone": alone, "actor": actor, "learner": learner}
+    return {
+        "alone": alone,
+        "service": service,
+        "actor": json.loads((out / "actor.json").read_text()),
+        "learner": json.loads((out / "learner.json").read_text()),
+    }
 
 
 def broadcast_latencies(run: dict) -> dict[str, np.ndarray]:
@@ -639,17 +691,19 @@ def broadcast_latencies(run: dict) -> dict[str, np.ndarray]:
         later = [t for u, t in times.items() if int(u) >= v]
         return min(later) if later else math.nan
 
-    w0, w1 = run["actor"]["window"]
-    published = [
-        (int(v), t) for v, t in run["learner"]["published"] if w0 <= t <= w1 - 1e9 and v > 0
-    ]
+    windows = [w["window"] for w in run["service"]]
+
+    def inside(t: int) -> bool:
+        return any(w0 <= t <= w1 - 1e9 for w0, w1 in windows)
+
+    published = [(int(v), t) for v, t in run["learner"]["published"] if inside(t) and v > 0]
     out = {}
     for key in ("received", "acted"):
         times = run["actor"][key]
         out[key] = np.array([(first_at_least(times, v) - t) / 1e6 for v, t in published])
         out[key] = out[key][np.isfinite(out[key])]
     out["published"] = np.array(len(published))
-    out["versions_acted"] = np.array(sum(w0 <= t <= w1 for t in run["actor"]["acted"].values()))
+    out["versions_acted"] = np.array(sum(map(inside, run["actor"]["acted"].values())))
     return out
 
 
@@ -661,9 +715,7 @@ def actor_runs(args: argparse.Namespace) -> dict[str, dict]:
         args._actor_runs = {}
         for label, config in ACTOR_RUNS:
             out = pathlib.Path(tempfile.mkdtemp(prefix="bpp-actor-"))
-            args._actor_runs[label] = service_run(
-                config, args.actor_seconds, args.alone_seconds, out
-            )
+            args._actor_runs[label] = service_run(config, args.rounds, args.actor_seconds, out)
     return args._actor_runs
 
 
@@ -904,29 +956,31 @@ def e2e_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
 def actor_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
     rows = []
     for label, run in actor_runs(args).items():
-        alone = float(np.mean(run["alone"]))
-        rate = run["actor"]["rate"]
+        alone, service = run["alone"], [w["rate"] for w in run["service"]]
+        # each service window against the mean of the alone windows either side of it
+        ratios = [r / ((alone[i] + alone[i + 1]) / 2) for i, r in enumerate(service)]
         rows.append(
             [
                 label,
-                " / ".join(f"{a:.0f}" for a in run["alone"]),
-                f"{rate:.0f}",
-                f"{rate / alone:.2f}",
+                " / ".join(f"{a:.0f}" for a in alone),
+                " / ".join(f"{r:.0f}" for r in service),
+                f"{np.median(ratios):.2f} ({min(ratios):.2f} to {max(ratios):.2f})",
                 f"{run['learner']['updates_per_s']:.0f}",
                 f"{run['actor']['dropped_outbox']:.0f}",
             ]
         )
     header = [
         "run",
-        "alone env steps/s (before / after)",
-        "in service env steps/s",
-        "service / alone",
+        "alone env steps/s (windows in order)",
+        "in service env steps/s (between them)",
+        "service / alone, median (range)",
         "learner updates/s",
         "outbox drops",
     ]
     title = (
         f"### Actor efficiency (learner + router pinned to core {LEARNER_CORE}, actor to core "
-        f"{ACTOR_CORE}; {args.actor_seconds:.0f} s in service, {args.alone_seconds:.0f} s alone)"
+        f"{ACTOR_CORE}; {args.rounds} rounds of {args.actor_seconds:.0f} s alone, "
+        f"{args.actor_seconds:.0f} s in service)"
     )
     return title + "\n\n" + table(header, rows)
 
@@ -1000,7 +1054,7 @@ def run_worker(argv: list[str]) -> None:
     elif kind == "learner":
         timed_learner(config, json.loads(rest[0]), float(rest[1]), rest[2])
     elif kind == "actor":
-        timed_actor(config, json.loads(rest[0]), float(rest[1]), float(rest[2]), rest[3])
+        timed_actor(config, json.loads(rest[0]), float(rest[1]), rest[2])
     else:
         raise SystemExit(f"unknown worker {kind!r}")
 
@@ -1024,9 +1078,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("--connect", help=argparse.SUPPRESS)
     parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
-    parser.add_argument("--actor-seconds", type=float, default=30, help="service actor window")
+    parser.add_argument("--actor-seconds", type=float, default=10, help="actor window, each")
+    parser.add_argument("--rounds", type=int, default=4, help="alone/service window pairs")
     parser.add_argument("--scale-seconds", type=float, default=15, help="SAC learner timing")
-    parser.add_argument("--alone-seconds", type=float, default=15, help="alone actor window")
     args = parser.parse_args(argv)
     if args.worker:
         run_worker(args.worker)
