@@ -1,4 +1,4 @@
-"""Service benchmarks: learner ingest on one core, and the wire codec over Zenoh.
+"""Service benchmarks: ingest, codec over Zenoh, actor efficiency, broadcast, end to end, scale.
 
 - **Ingest**: what the learner does with each transition batch it receives,
   on one core (``torch.set_num_threads(1)``): :func:`services.wire.decode_transitions`
@@ -21,8 +21,35 @@
   before its put. Rates are over the messages after a 10% warm-up, by the
   subscriber's clock; medians over interleaved trials. Target: ours / raw
   >= 0.8 in messages/s (MB/s is the same ratio: same frames).
+- **Actor efficiency** (``actor``): env steps/s of actor 0 inside a running
+  service (``bpp router`` and a training learner pinned to core 0 with
+  ``os.sched_setaffinity``, the actor service's process to core 1), against
+  ``Actor.collect(actor.steps_per_batch)`` alone in a process of its own
+  (same envs and policy, one thread, core 1), for Wahba and PickCube-v1
+  SAC-BPP. Alone and service windows alternate (``--rounds`` of
+  ``--actor-seconds`` each) while the learner trains throughout; each
+  service window is compared with the alone windows either side of it.
+  Target: >= 0.9.
+- **Weight broadcast** (``broadcast``), in the same runs: the learner notes
+  ``time.monotonic_ns`` before encoding each version it publishes; the
+  actor notes when it decoded a version and when it computed its first
+  action with it. For each version published in a service window (versions
+  > 0), the time until the actor had decoded, and had acted with, that
+  version or a newer one (it skips superseded versions). The learner
+  publishes after every update here (``train_due(max_updates=1)``; by
+  default once per pass of at most 64 updates). Target: p99 < 50 ms.
+- **End to end** (``e2e``): ``bpp train`` and ``bpp launch --actors 1`` on
+  ``configs/wahba_sac_bpp.yaml``, interleaved per seed, then
+  ``bpp launch --actors 2``: final evaluation (last ``eval`` record of
+  ``metrics.jsonl``), wall-clock seconds of the command, and the learner's
+  ``env_steps_per_s`` (last ``train`` record).
+- **Scale** (``scale``): what one learner (CPU, one thread, core 0) trains
+  on per second, SAC at each config's schedule and PPO per rollout, over
+  what one actor produces alone: the actors one learner can take.
 
-Run: ``PYTHONPATH=. python benchmarks/service.py [--messages 3000] [--trials 3] [--skip-zenoh]``
+Run: ``PYTHONPATH=. python benchmarks/service.py [--messages 3000] [--trials 3] [--skip-zenoh]
+[--only ingest zenoh actor broadcast e2e scale] [--rounds 4] [--actor-seconds 10]
+[--e2e-seeds 3] [--e2e-steps N]``
 """
 
 from __future__ import annotations
@@ -674,16 +701,18 @@ def service_run(
         for proc in reversed(started):
             stop_group(proc, 10)
         log.close()
-    return {
+    run = {
         "alone": alone,
         "service": service,
         "actor": json.loads((out / "actor.json").read_text()),
         "learner": json.loads((out / "learner.json").read_text()),
     }
+    (out / "run.json").write_text(json.dumps(run))
+    return run
 
 
 def broadcast_latencies(run: dict) -> dict[str, np.ndarray]:
-    """Milliseconds from the publish of each version ``v`` in the measuring window until the
+    """Milliseconds from the publish of each version ``v`` in a service window until the
     actor had decoded (``received``) and until it first acted (``acted``) with ``v`` or a
     newer version: the actor skips versions superseded before it gets to them."""
 
@@ -691,10 +720,16 @@ def broadcast_latencies(run: dict) -> dict[str, np.ndarray]:
         later = [t for u, t in times.items() if int(u) >= v]
         return min(later) if later else math.nan
 
-    windows = [w["window"] for w in run["service"]]
+    # A version published in a window's last two batches may be first acted with only in the
+    # next window: left out.
+    batch_ns = [2e9 * run["actor"]["batch_steps"] / w["rate"] for w in run["service"]]
+    windows = [
+        (w0, w1 - margin)
+        for (w0, w1), margin in zip([w["window"] for w in run["service"]], batch_ns, strict=True)
+    ]
 
     def inside(t: int) -> bool:
-        return any(w0 <= t <= w1 - 1e9 for w0, w1 in windows)
+        return any(w0 <= t <= w1 for w0, w1 in windows)
 
     published = [(int(v), t) for v, t in run["learner"]["published"] if inside(t) and v > 0]
     out = {}
@@ -990,6 +1025,7 @@ def broadcast_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
     rows = []
     for label, run in actor_runs(args).items():
         lat = broadcast_latencies(run)
+        rates = [w["rate"] for w in run["service"]]
         rec, act = lat["received"], lat["acted"]
         rows.append(
             [
@@ -999,7 +1035,7 @@ def broadcast_section(args: argparse.Namespace, ws: dict[str, Workload]) -> str:
                 f"{np.percentile(rec, 99):.1f}",
                 f"{np.percentile(act, 50):.1f}",
                 f"{np.percentile(act, 99):.1f}",
-                f"{run['actor']['batch_steps'] / run['actor']['rate'] * 1e3:.0f}",
+                f"{run['actor']['batch_steps'] / np.median(rates) * 1e3:.0f}",
             ]
         )
     header = [
