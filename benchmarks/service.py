@@ -568,7 +568,7 @@ def timed_actor(config_path: str, overrides: list[str], warmup: float, result: s
     pathlib.Path(result).write_text(json.dumps(out))
 
 
-def actor_alone(config_path: str, seconds: float, result: str) -> None:
+def actor_alone(config_path: str, overrides: list[str], seconds: float, result: str) -> None:
     """Worker: ``Actor.collect(actor.steps_per_batch)`` in a loop, no transport, one thread.
 
     The same envs and policy as the service's actor 0, acting with the policy
@@ -582,7 +582,7 @@ def actor_alone(config_path: str, seconds: float, result: str) -> None:
     from services.messages import to_flat
 
     torch.set_num_threads(1)
-    config = load_config(config_path, [])
+    config = load_config(config_path, overrides)
     actor = Actor(config, 0, actor_id="actor0")
     actor.load_weights(to_flat(actor.policy.state_dict(), 1))
     k = config.actor.steps_per_batch
@@ -643,7 +643,7 @@ def reply(proc: subprocess.Popen) -> str:
 
 
 def service_run(
-    config: str, rounds: int, seconds: float, out: pathlib.Path
+    config: str, rounds: int, seconds: float, out: pathlib.Path, extra: Sequence[str] = ()
 ) -> dict[str, list | dict]:
     """Router + learner (core 0, training throughout) and an actor service (core 1); then
     ``rounds`` times: the actor alone (its own process, core 1, ``seconds``) and a window of
@@ -655,7 +655,7 @@ def service_run(
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_id = "bench-" + pathlib.Path(config).stem.replace("_", "-")
-    sets = service_overrides(endpoint, out, run_id)
+    sets = [*service_overrides(endpoint, out, run_id), *extra]
     started: list[subprocess.Popen] = []
     log = (out / f"{run_id}.log").open("w")
     alone, service = [], []
@@ -674,7 +674,7 @@ def service_run(
         return proc
 
     def alone_rate(i: int) -> float:
-        command = ["alone", config, str(seconds)]
+        command = ["alone", config, json.dumps(list(extra)), str(seconds)]
         return worker(command, ACTOR_CORE, out / f"alone{i}.json", 600)["rate"]
 
     try:
@@ -749,8 +749,11 @@ def actor_runs(args: argparse.Namespace) -> dict[str, dict]:
     if not hasattr(args, "_actor_runs"):
         args._actor_runs = {}
         for label, config in ACTOR_RUNS:
+            if args.actor_runs and not any(key in config for key in args.actor_runs):
+                continue
             out = pathlib.Path(tempfile.mkdtemp(prefix="bpp-actor-"))
-            args._actor_runs[label] = service_run(config, args.rounds, args.actor_seconds, out)
+            run = service_run(config, args.rounds, args.actor_seconds, out, args.actor_set)
+            args._actor_runs[label + "".join(f", {s}" for s in args.actor_set)] = run
     return args._actor_runs
 
 
@@ -1084,7 +1087,7 @@ def run_worker(argv: list[str]) -> None:
 
     kind, config, *rest = argv
     if kind == "alone":
-        actor_alone(config, float(rest[0]), rest[1])
+        actor_alone(config, json.loads(rest[0]), float(rest[1]), rest[2])
     elif kind == "learner-rate":
         learner_rate(config, float(rest[0]), rest[1])
     elif kind == "learner":
@@ -1116,6 +1119,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("--actor-seconds", type=float, default=10, help="actor window, each")
     parser.add_argument("--rounds", type=int, default=4, help="alone/service window pairs")
+    parser.add_argument(
+        "--actor-runs", nargs="+", default=[], metavar="NAME", help="e.g. wahba (default: all)"
+    )
+    parser.add_argument(
+        "--actor-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override for the actor/broadcast runs, e.g. actor.steps_per_batch=4",
+    )
     parser.add_argument("--scale-seconds", type=float, default=15, help="SAC learner timing")
     args = parser.parse_args(argv)
     if args.worker:
