@@ -9,6 +9,8 @@ STAMP  := $(VENV)/.bpp-installed
 VULKAN := $(VENV)/.vulkan-ready
 KERNELS := $(VENV)/.kernels-built
 CONFIG ?= configs/wahba_sac_bpp.yaml
+ACTORS ?= 2
+ROUTER ?= tcp/127.0.0.1:7447
 RUNS   ?= runs
 NAME   := $(basename $(notdir $(CONFIG)))
 # Each `make run` is a new run, $(RUNS)/<config name>-<date>-<time>; earlier runs are kept.
@@ -20,7 +22,7 @@ LAST_RUN = $(notdir $(lastword $(sort $(STARTED))))
 # pyproject.toml's requires-python.
 PY_SUPPORTED := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] < (3, 13))
 
-.PHONY: setup run resume test lint bench clean
+.PHONY: setup run train resume test lint bench clean
 
 setup: $(STAMP) $(VULKAN) $(KERNELS)
 
@@ -59,14 +61,21 @@ $(KERNELS): $(wildcard bpp/kernels/*.cpp) $(STAMP)
 	@if $(PY) -m bpp.kernels; then touch $@; else \
 	    echo "warning: C++ kernels unavailable; bpp uses its pure-torch paths" >&2; fi
 
+# The service as users meet it: a router, a learner and $(ACTORS) actors on this host.
 run: setup
+	$(BPP) launch --actors $(ACTORS) --router $(ROUTER) --config $(CONFIG) \
+	    --set output_dir=$(RUNS) --set run_id=$(RUN_ID)
+
+# The same training in one process (deterministic: the same config gives the same numbers).
+train: setup
 	$(BPP) train --config $(CONFIG) --set output_dir=$(RUNS) --set run_id=$(RUN_ID)
 
-# Continue the newest `make run` of CONFIG from its latest checkpoint.
+# Continue the newest `make run` (or `make train`) of CONFIG from its latest checkpoint.
 resume: setup
 	@test -n "$(LAST_RUN)" || { \
 	    echo "error: no run of $(CONFIG) in $(RUNS)/ to resume; 'make run' starts one" >&2; exit 2; }
-	$(BPP) train --config $(CONFIG) --set output_dir=$(RUNS) --set run_id=$(LAST_RUN) --resume
+	$(BPP) launch --actors $(ACTORS) --router $(ROUTER) --config $(CONFIG) \
+	    --set output_dir=$(RUNS) --set run_id=$(LAST_RUN) --resume
 
 test: setup
 	$(PY) -m pytest

@@ -137,10 +137,18 @@ class ActorService:
     def _apply_newest(self) -> bool:
         with self._lock:
             latest, self._latest = self._latest, None
-        if latest is not None and self.actor.load_weights(latest):
-            self.weights_loaded += 1
-            return True
-        return False
+        if latest is None:
+            return False
+        incarnation = self.actor.incarnation
+        if not self.actor.load_weights(latest):
+            return False
+        self.weights_loaded += 1
+        if 0 <= incarnation < latest.incarnation:
+            _log.info(
+                "%s: following the restarted learner (incarnation %d, version %d)",
+                self.name, latest.incarnation, latest.version,
+            )  # fmt: skip
+        return True
 
     def wait_for_weights(self, stop: threading.Event, poll_s: float = 0.5) -> bool:
         """Ask for the learner's latest weights until some arrive (True) or ``stop`` (False)."""

@@ -289,6 +289,7 @@ def _run_launch(args: argparse.Namespace) -> int:
         print(f"bpp: error: {err}", file=sys.stderr)
         return 2
     if result.reason == "finished":
+        print(f"done: {result.steps} env steps")
         if result.final_eval is not None:
             print(f"final eval (mode action): {_format_eval(result.final_eval)}")
         else:

@@ -166,8 +166,8 @@ class LearnerConfig(BaseModel):
     )
     evaluate: bool = Field(
         True,
-        description="Evaluate in the learner every eval_every env steps and at the end (off "
-        "when an eval actor does it: bpp launch --eval-actor).",
+        description="Evaluate in the learner every eval_every env steps (off when an eval "
+        "actor does it: bpp launch --eval-actor). The final evaluation always runs.",
     )
     max_backlog: int = Field(
         1_000,

@@ -614,7 +614,9 @@ def build_specs(
     common = ("--config", config_path, *sets)
     router_spec = ChildSpec("router", (*cli, "router", "--listen", router))
     mode = ("--resume",) if resume else ("--overwrite",) if overwrite else ()
-    learner_spec = ChildSpec("learner", (*cli, "learner", *common, *mode))
+    # An eval actor takes over the periodic evaluations (the learner keeps the final one).
+    periodic = ("--set", "learner.evaluate=false") if eval_actor else ()
+    learner_spec = ChildSpec("learner", (*cli, "learner", *common, *periodic, *mode))
     actor_specs = [
         ChildSpec(f"actor{i}", (*cli, "actor", *common, "--index", str(i))) for i in range(actors)
     ]

@@ -102,6 +102,8 @@ RESUMABLE_CHANGES = frozenset(
         "actor",
     }
 )
+#: Batches whose policy-version lag the lag metrics summarise.
+RECENT_BATCHES = 1_000
 #: Actor index whose episode seeds the evaluation episodes use (no training actor has it).
 EVAL_ACTOR_INDEX = 1_000_000
 
@@ -252,10 +254,11 @@ class LearnerService:
         self.wall_s = 0.0  # wall time of earlier incarnations
         self.actors_alive: set[str] = set()
         self.actors_seen: set[str] = set()
-        self._lags: list[int] = []
+        self._lags: deque[int] = deque(maxlen=RECENT_BATCHES)  # policy-version lag of batches
         self._evals: deque[EpisodeReport] = deque(maxlen=64)
         self._eval_group: EnvGroup | None = None
         self._published: tuple[int, int] | None = None
+        self._logged: tuple[int, int] | None = None  # (steps, updates) of the last train record
         self._start = time.monotonic()
         self._start_steps = 0
         self._start_updates = 0
@@ -516,7 +519,7 @@ class LearnerService:
         cfg = self.config
         now = self.steps
         if _crossed(before, now, cfg.log_every):
-            self.log({"kind": "train", "step": now, **self.metrics(), "wall_s": self.elapsed()})
+            self.log_train()
         self._log_remote_evals()
         if cfg.learner.evaluate and _crossed(before, now, cfg.eval_every):
             self.evaluate()
@@ -526,6 +529,11 @@ class LearnerService:
         if _crossed(before, now, cfg.checkpoint_every) and not self.done:
             self.checkpoint(extra() if extra is not None else None)
 
+    def log_train(self) -> None:
+        """Append a ``train`` record of :meth:`metrics` to ``metrics.jsonl``."""
+        self._logged = (self.steps, self.learner.algo.n_updates)
+        self.log({"kind": "train", "step": self.steps, **self.metrics(), "wall_s": self.elapsed()})
+
     def publish_metrics(self) -> None:
         report = MetricsReport(
             source="learner", step=self.steps, wall_time=time.time(), values=self.metrics()
@@ -533,15 +541,17 @@ class LearnerService:
         self.transport.put("metrics", "learner", encode_metrics(report, self.config.run_id))
 
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """Final evaluation (unless the last one is current), checkpoint and weights."""
+        """Final train record and evaluation (unless current), checkpoint and weights."""
         self._log_remote_evals()
+        if self._logged != (self.steps, self.learner.algo.n_updates):
+            self.log_train()
         last_eval_step = None
         if self.metrics_path.exists():
             for line in self.metrics_path.read_text().splitlines():
                 record = json.loads(line)
                 if record["kind"] == "eval":
                     last_eval_step = record["step"]
-        if self.config.learner.evaluate and last_eval_step != self.steps:
+        if last_eval_step != self.steps:
             self.evaluate()
         self.checkpoint(extra)
         self._published = None

@@ -147,12 +147,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make, for the README's commands")
-def test_make_resume_continues_an_interrupted_make_run(tmp_path):
-    """The README's recovery path: ``make run``, Ctrl-C after a checkpoint, ``make resume``."""
+def test_make_resume_continues_an_interrupted_make_run(tmp_path, free_port):
+    """The README's recovery path: ``make run`` (the service), Ctrl-C after a checkpoint,
+    ``make resume``."""
     venv = Path(sys.executable).parent.parent
     if not (venv / "bin" / "bpp").is_file():
         pytest.skip(f"no bpp console script in {venv} (pip install -e . there)")
-    data = tiny(tmp_path, "sac", total_steps=10**6, checkpoint_every=32, eval_every=0)
+    data = tiny(tmp_path, "sac", total_steps=10**6, checkpoint_every=256, eval_every=0)
     config = tmp_path / "tiny.yaml"
     config.write_text(json.dumps(data.model_dump(mode="json")))  # JSON is YAML
     runs = tmp_path / "runs"
@@ -161,7 +162,10 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.upper().startswith("BPP_")}
     env = {k: v for k, v in env.items() if k not in inherited}
     # `-o setup`: the environment this test runs in is the set-up one.
-    make = ["make", "-s", "-o", "setup", f"VENV={venv}", f"CONFIG={config}", f"RUNS={runs}"]
+    make = [
+        "make", "-s", "-o", "setup", f"VENV={venv}", f"CONFIG={config}", f"RUNS={runs}",
+        f"ROUTER=tcp/127.0.0.1:{free_port}",
+    ]  # fmt: skip
 
     nothing = subprocess.run([*make, "resume"], cwd=REPO, env=env, capture_output=True, text=True)
     assert nothing.returncode != 0 and "no run of" in nothing.stderr
@@ -183,15 +187,15 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
             run.wait()
-    assert run.returncode != 0, log.read_text()
+    assert "[launch]" in log.read_text()
     (run_dir,) = runs.glob("tiny-*")
     _, meta = load_checkpoint(run_dir)
     interrupted_at = meta["steps"]
-    assert 32 <= interrupted_at < 10**6
+    assert 256 <= interrupted_at < 10**6
     # An older run of the same config: `make resume` must pick the newest.
     (runs / "tiny-20000101-000000").mkdir()
 
-    target = interrupted_at + 48
+    target = interrupted_at + 512
     resumed = subprocess.run(
         [*make, "resume"],
         cwd=REPO,
@@ -200,12 +204,16 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path):
         text=True,
         timeout=300,
     )
-    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert f"environment overrides: total_steps={target} (BPP_TOTAL_STEPS)" in resumed.stderr
-    assert f"done: {target} env steps" in resumed.stdout
+    done = int(resumed.stdout.split("done: ")[1].split()[0])
+    batch = data.actor.steps_per_batch * data.env.num_envs  # the learner takes whole batches
+    assert target <= done < target + batch
     assert f"run directory: {run_dir}" in resumed.stdout
+    _, meta = load_checkpoint(run_dir)
+    assert meta["incarnation"] >= 1 and meta["steps"] == done
     steps = [r["step"] for r in records(run_dir) if r["kind"] == "train"]
-    assert steps == list(range(16, target + 1, 16))  # cut back to the checkpoint, then continued
+    assert steps == sorted(steps) and steps[-1] == done  # cut back, then continued
 
 
 class IdentityPolicy(torch.nn.Module):
