@@ -643,8 +643,14 @@ def launch(
     ``config`` is the config the children will load from ``config_path`` and
     ``overrides`` (the same environment too); it supplies the restart policy
     (``actor.max_restarts``, ``actor.restart_delay_s``), the metrics file
-    (``run_dir / "metrics.jsonl"``), ``total_steps`` and ``progress``.
+    (``run_dir / "metrics.jsonl"``), ``total_steps`` and ``progress``. For PPO
+    without ``ppo.rollout_samples`` the rollout is one segment from each
+    actor, ``actors * n_steps * num_envs`` samples, as SB3 with all their envs.
     """
+    overrides = list(overrides)
+    if config.algo == "ppo" and config.ppo.rollout_samples is None:
+        per_actor = config.ppo.n_steps * config.env.num_envs
+        overrides.append(f"ppo.rollout_samples={actors * per_actor}")
     router_spec, learner_spec, actor_specs = build_specs(
         config_path,
         overrides,

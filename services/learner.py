@@ -9,12 +9,13 @@ The learner owns the algorithm state (:class:`bpp.algos.SAC` or
 (:attr:`bpp.algos.SAC.updates_due`). PPO: a rollout is ``n_steps`` steps of
 each of ``n_envs`` envs; :meth:`Learner.train_step` trains once it is full.
 
-**Stale PPO data.** PPO is on-policy: a batch whose ``policy_version`` is not
-the learner's current version (collected before the last update, or a
-warm-up batch with version ``-1``) is *dropped*, counted in the
-``stale_dropped`` metric, and never trained on; the actor that sent it
-catches up when it next loads weights. Samples beyond a full rollout are
-dropped likewise (``overflow_dropped``).
+**Stale PPO data.** PPO is on-policy: a batch more than ``ppo.max_policy_lag``
+versions behind the learner (by default, any batch not of its current
+version) is *dropped*, counted in the ``stale_dropped`` metric, and never
+trained on; the actor that sent it catches up when it next loads weights.
+Kept older batches are corrected V-trace style (:meth:`bpp.algos.PPO.add`;
+``lagged_samples``). Samples beyond a full rollout are dropped likewise
+(``overflow_dropped``).
 
 **Versions.** The weights version is the number of policy updates: SAC's
 gradient steps, or PPO's rollouts trained on. Version 0 is the initial policy.
@@ -178,6 +179,7 @@ class Learner:
         else:
             out["rollout_bytes"] = float(algo.rollout.nbytes)
             out["stale_dropped"] = float(algo.stale_dropped)
+            out["lagged_samples"] = float(algo.lagged_samples)
             out["overflow_dropped"] = float(algo.overflow_dropped)
         out.update({f"train/{k}": float(v) for k, v in self.last_train.items()})
         return out

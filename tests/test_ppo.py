@@ -323,3 +323,72 @@ def test_a_learner_on_a_device_keeps_its_state_there_and_learns_like_on_the_cpu(
     resumed.load_state_dict(ppo.state_dict())
     for p, q in zip(resumed.policy.parameters(), ppo.policy.parameters(), strict=True):
         torch.testing.assert_close(q.cpu(), p, rtol=0, atol=0)
+
+
+def test_gae_with_unit_importance_weights_is_gae_and_weights_cut_the_traces():
+    from bpp.algos.buffers import compute_gae
+
+    g = torch.Generator().manual_seed(0)
+    r, v, nv = (torch.randn(5, 3, generator=g) for _ in range(3))
+    term = torch.zeros(5, 3)
+    trunc = torch.zeros(5, 3)
+    term[2, 1] = 1.0
+    plain = compute_gae(r, v, nv, term, trunc, 0.9, 0.8)
+    ones = compute_gae(r, v, nv, term, trunc, 0.9, 0.8, torch.ones(5, 3))
+    for a, b in zip(plain, ones, strict=True):
+        torch.testing.assert_close(a, b)
+    # Hand-computed V-trace for one env, two steps: delta_t = rho_t (r + g V' - V),
+    # A_0 = delta_0 + g lam rho_0 A_1.
+    rho = torch.tensor([[0.5], [0.25]])
+    r2, v2, nv2 = (
+        torch.tensor([[1.0], [2.0]]),
+        torch.tensor([[0.5], [1.0]]),
+        torch.tensor([[1.0], [3.0]]),
+    )
+    z = torch.zeros(2, 1)
+    adv, ret = compute_gae(r2, v2, nv2, z, z, 0.9, 0.8, rho)
+    d1 = 0.25 * (2.0 + 0.9 * 3.0 - 1.0)
+    d0 = 0.5 * (1.0 + 0.9 * 1.0 - 0.5)
+    torch.testing.assert_close(adv, torch.tensor([[d0 + 0.9 * 0.8 * 0.5 * d1], [d1]]))
+    torch.testing.assert_close(ret, adv + v2)
+    with pytest.raises(ValueError, match="rho"):
+        compute_gae(r, v, nv, term, trunc, 0.9, 0.8, torch.ones(5, 2))
+
+
+def test_max_policy_lag_keeps_recent_segments_with_current_values_and_drops_older():
+    torch.manual_seed(0)
+    obs_shape = (3,)
+    head = DiagGaussianHead(2)
+
+    def segment(version, T=4, E=2):
+        return {
+            "obs": torch.randn(T, E, 3),
+            "next_obs": torch.randn(T, E, 3),
+            "action": torch.randn(T, E, 2),
+            "reward": torch.randn(T, E),
+            "terminated": torch.zeros(T, E),
+            "truncated": torch.zeros(T, E),
+            "log_prob": torch.full((T, E), -2.0),
+            "value": torch.full((T, E), 100.0),  # the acting critic's: not used when lagged
+            "policy_version": version,
+        }
+
+    cfg = PPOConfig(n_steps=4, batch_size=8, n_epochs=1, max_policy_lag=1)
+    ppo = PPO(obs_shape, head, cfg, n_envs=2, state_independent=[2, 3])
+    ppo.version = 3
+    assert ppo.add(segment(1)) == 0 and ppo.stale_dropped == 8  # two versions old
+    assert ppo.add(segment(4)) == 0 and ppo.stale_dropped == 16  # from the future
+    seg = segment(2)
+    assert ppo.add(seg) == 8 and ppo.lagged_samples == 8
+    values = ppo.policy.value(seg["obs"].reshape(8, 3))
+    torch.testing.assert_close(ppo.rollout.value[:8], values)  # the current critic's
+    assert ppo.ready
+    strict = PPO(obs_shape, head, PPOConfig(n_steps=4, batch_size=8, n_epochs=1), n_envs=2)
+    strict.version = 3
+    assert strict.add(segment(2)) == 0  # synchronous: only the current version
+
+
+def test_rollout_samples_sets_the_rollout_size_over_all_actors():
+    cfg = PPOConfig(n_steps=4, batch_size=8, rollout_samples=24)
+    ppo = PPO((3,), DiagGaussianHead(2), cfg, n_envs=2, state_independent=[2, 3])
+    assert ppo.rollout.capacity == 24

@@ -208,6 +208,7 @@ def compute_gae(
     truncated: Tensor,
     gamma: float,
     gae_lambda: float,
+    rho: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Generalised advantage estimation over a time-major segment.
 
@@ -222,6 +223,13 @@ def compute_gae(
     equals SB3's GAE with its timeout bootstrap (it adds ``gamma V(s'_t)`` to
     the reward of truncated steps). Returns ``(advantages, returns)`` with
     ``returns = advantages + values`` (SB3's TD(lambda) target).
+
+    ``rho`` ``(T, E)``, for data of an older policy ``mu``, holds the truncated
+    importance weights ``min(1, pi(a_t|s_t) / mu(a_t|s_t))``. They weight each
+    TD error and cut the traces, as V-trace does with ``rho_bar = c_bar = 1``:
+    ``delta_t <- rho_t delta_t`` and ``A_t = delta_t + gamma lambda rho_t
+    (1 - d_t) A_{t+1}``, so ``returns`` are V-trace's targets ``v_t`` and
+    ``A_t = v_t - V(s_t)``. With ``rho = 1`` (on-policy data) this is GAE.
     """
     shapes = {t.shape for t in (rewards, values, next_values, terminated, truncated)}
     if len(shapes) != 1 or rewards.dim() != 2:
@@ -229,10 +237,16 @@ def compute_gae(
     not_terminated = 1.0 - terminated
     not_done = 1.0 - torch.maximum(terminated, truncated)
     deltas = rewards + gamma * not_terminated * next_values - values
+    trace = gamma * gae_lambda * not_done
+    if rho is not None:
+        if rho.shape != rewards.shape:
+            raise ValueError(f"rho must be (T, E) like the rewards, got {tuple(rho.shape)}")
+        deltas = rho * deltas
+        trace = trace * rho
     advantages = torch.zeros_like(deltas)
     running = torch.zeros_like(deltas[0])
     for t in range(rewards.shape[0] - 1, -1, -1):
-        running = deltas[t] + gamma * gae_lambda * not_done[t] * running
+        running = deltas[t] + trace[t] * running
         advantages[t] = running
     return advantages, advantages + values
 

@@ -55,11 +55,17 @@ class PPOConfig(BaseModel):
     adam_eps: float = Field(1e-5, gt=0, description="Adam epsilon (SB3's policies use 1e-5).")
     n_steps: int = Field(2048, ge=1, description="Steps per env per rollout.")
     batch_size: int = Field(64, ge=1, description="Minibatch size.")
+    rollout_samples: int | None = Field(
+        None,
+        ge=1,
+        description="Samples per rollout over all actors; None: n_steps * n_envs (SB3). bpp "
+        "launch sets actors * n_steps * num_envs.",
+    )
     max_policy_lag: int = Field(
         0,
         ge=0,
-        description="Distributed PPO: the oldest policy version, behind the current one, whose "
-        "data is still trained on (0: synchronous, older data is dropped and counted).",
+        description="Distributed PPO: train on segments up to this many versions old, with "
+        "V-trace's truncated importance weights (0: synchronous; older data is dropped).",
     )
     n_epochs: int = Field(10, ge=1, description="Passes over each rollout.")
     gamma: float = Field(0.99, ge=0, le=1, description="Discount factor.")
@@ -248,13 +254,17 @@ class PPO:
             self.params, lr=cfg.learning_rate, eps=cfg.adam_eps, fused=True
         )
         self.rollout = RolloutBuffer(
-            cfg.n_steps * n_envs, self.obs_shape, head.action_dim, self.device
+            cfg.rollout_samples or cfg.n_steps * n_envs,
+            self.obs_shape,
+            head.action_dim,
+            self.device,
         )
         self.generator = torch.Generator().manual_seed(seed)
         self.version = 0  # policy version; bumped by every train()
         self.n_updates = 0  # epochs run (SB3's counter)
         self.num_timesteps = 0  # samples accepted
         self.stale_dropped = 0  # samples refused for an old policy version
+        self.lagged_samples = 0  # samples kept from older versions (max_policy_lag > 0)
         self.overflow_dropped = 0  # samples beyond a full rollout
 
     # ---- data ---------------------------------------------------------------
@@ -270,12 +280,21 @@ class PPO:
         (T, E, a)``, ``reward``, ``terminated``, ``truncated``, ``log_prob``,
         ``value`` (all ``(T, E)``), ``next_obs (T, E, *obs_shape)`` (after each
         step: the real last observation where an episode ended) and the int
-        ``policy_version``. A segment from another version is dropped (0).
-        GAE runs within the segment and bootstraps from ``V(s'_{T-1})`` at its
-        end, so a segment of ``n_steps`` steps gives exactly SB3's advantages.
+        ``policy_version``. GAE runs within the segment and bootstraps from
+        ``V(s'_{T-1})`` at its end, so a segment of ``n_steps`` steps gives
+        exactly SB3's advantages.
+
+        A segment ``lag = version - policy_version`` versions old is dropped
+        (0 returned, counted in :attr:`stale_dropped`) unless ``0 <= lag <=
+        max_policy_lag``. A kept older segment is corrected V-trace style
+        (:func:`compute_gae` with ``rho``): the values are the current
+        critic's, the importance weights compare the current policy with the
+        one that acted, and the PPO ratio is taken against the acting
+        policy's ``log_prob``, as the segment carries it.
         """
         require_keys(batch, (*self.SEGMENT_KEYS, "policy_version"))
-        if int(batch["policy_version"]) != self.version:
+        lag = self.version - int(batch["policy_version"])
+        if not 0 <= lag <= self.config.max_policy_lag:
             n = int(as_float_tensor(batch["reward"], "reward").numel())
             self.stale_dropped += n
             return 0
@@ -296,17 +315,25 @@ class PPO:
             if tuple(f[k].shape) != shape:
                 raise ValueError(f"field {k!r} has shape {tuple(f[k].shape)}, expected {shape}")
 
+        obs = f["obs"].reshape(T * E, *self.obs_shape)
         next_values = self.policy.value(f["next_obs"].reshape(T * E, *self.obs_shape)).view(T, E)
+        values, rho = f["value"], None
+        if lag > 0:
+            with torch.no_grad():
+                values = self.policy.value(obs).view(T, E)
+                log_prob = self.policy.distribution(obs).log_prob(f["action"].reshape(T * E, -1))
+                rho = (log_prob.view(T, E) - f["log_prob"]).exp().clamp(max=1.0)
+            self.lagged_samples += T * E
         cfg = self.config
         advantages, returns = compute_gae(
-            f["reward"], f["value"], next_values, f["terminated"], f["truncated"],
-            cfg.gamma, cfg.gae_lambda,
+            f["reward"], values, next_values, f["terminated"], f["truncated"],
+            cfg.gamma, cfg.gae_lambda, rho,
         )  # fmt: skip
         kept = self.rollout.add(
-            f["obs"].reshape(T * E, *self.obs_shape),
+            obs,
             f["action"].reshape(T * E, -1),
             f["log_prob"].reshape(-1),
-            f["value"].reshape(-1),
+            values.reshape(-1),
             advantages.reshape(-1),
             returns.reshape(-1),
         )
