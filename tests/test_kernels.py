@@ -20,3 +20,23 @@ def test_missing_compiler_warns_and_falls_back(monkeypatch):
     monkeypatch.setenv("CXX", "/nonexistent/c++")
     with pytest.warns(RuntimeWarning, match=r"no C\+\+ compiler '/nonexistent/c\+\+'.*g\+\+"):
         assert kernels.load.__wrapped__("kent") is False
+
+
+def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
+    import os
+    import time
+
+    from bpp import kernels
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    stale = tmp_path / "py311_cpu" / "bpp_x" / "lock"
+    stale.parent.mkdir(parents=True)
+    stale.touch()
+    old = time.time() - 2 * kernels.STALE_LOCK_S
+    os.utime(stale, (old, old))
+    fresh = tmp_path / "bpp_y" / "lock"
+    fresh.parent.mkdir()
+    fresh.touch()
+    kernels._clear_stale_lock("bpp_x")
+    kernels._clear_stale_lock("bpp_y")
+    assert not stale.exists() and fresh.exists()

@@ -29,9 +29,15 @@ TRANSITION_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "truncat
 def as_float_tensor(x: Any, name: str) -> Tensor:
     """``x`` (numpy, torch, list, bools) as a float32 tensor; ValueError if non-finite.
 
-    A torch tensor keeps its device; anything else lands on the CPU.
+    A torch tensor keeps its device; anything else lands on the CPU. A
+    read-only array (a zero-copy view of a received message) is copied, since
+    torch cannot view read-only memory; a writable one is viewed.
     """
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x)
+    if isinstance(x, Tensor):
+        t = x
+    else:
+        a = np.asarray(x)
+        t = torch.as_tensor(a) if a.flags.writeable else torch.tensor(a)
     t = t.to(torch.float32)
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"transition field {name!r} contains NaN or inf")

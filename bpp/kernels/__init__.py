@@ -101,6 +101,30 @@ def _warn_unavailable(name: str, why: str) -> None:
     )
 
 
+#: A build lock older than this is left by a build that was killed: torch's
+#: builder would wait on it forever. A real build takes well under a minute.
+STALE_LOCK_S = 600.0
+
+
+def _clear_stale_lock(extension: str) -> None:
+    """Remove ``<build root>/[*/]<extension>/lock`` if a killed build left it behind."""
+    import time
+
+    from torch.utils import cpp_extension
+
+    root = pathlib.Path(
+        os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
+    )
+    for lock in [root / extension / "lock", *root.glob(f"*/{extension}/lock")]:
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:
+            continue
+        if age > STALE_LOCK_S:
+            _log.warning("removing the stale build lock %s (%.0f s old)", lock, age)
+            lock.unlink(missing_ok=True)
+
+
 @functools.cache
 def load(name: str) -> bool:
     """Build (or reuse) and load the kernel ``bpp/kernels/<name>.cpp``; False if unavailable."""
@@ -114,6 +138,7 @@ def load(name: str) -> bool:
     try:
         from torch.utils import cpp_extension
 
+        _clear_stale_lock(f"bpp_{name}{suffix}")
         with _ninja_on_path():
             cpp_extension.load(
                 name=f"bpp_{name}{suffix}",
