@@ -256,8 +256,10 @@ def test_build_specs_passes_config_transport_and_roles():
         'transport.connect=["tcp/127.0.0.1:9001"]',
     )
     common = ("py", "-m", "services.cli")
+    # With an eval actor, the learner leaves the periodic evaluations to it.
+    periodic = ("--set", "learner.evaluate=false")
     assert learner == ChildSpec(
-        "learner", (*common, "learner", "--config", "c.yaml", *sets, "--resume")
+        "learner", (*common, "learner", "--config", "c.yaml", *sets, *periodic, "--resume")
     )
     assert [a.role for a in actors] == ["actor0", "actor1", "eval"]
     assert actors[1].argv == (*common, "actor", "--config", "c.yaml", *sets, "--index", "1")

@@ -137,8 +137,10 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
     assert "done: 24 env steps" in out and "final eval" in out
     run_dir = tmp_path / "run"
     assert (run_dir / "config.yaml").is_file() and (run_dir / "checkpoints" / "latest").is_file()
-    kinds = [r["kind"] for r in records(run_dir)]
-    assert kinds.count("train") == 1 and kinds[-1] == "eval"
+    # A train record every log_every (16) steps, and a last one at the end of the run.
+    assert [(r["kind"], r["step"]) for r in records(run_dir)] == [
+        ("train", 16), ("train", 24), ("eval", 24),
+    ]  # fmt: skip
     assert main(["train", "--config", str(config)]) == 2
     assert "--resume" in capsys.readouterr().err
 

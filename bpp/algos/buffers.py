@@ -26,6 +26,18 @@ from torch import Tensor
 TRANSITION_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
 
+def _as_array(x: Any, name: str) -> np.ndarray | Tensor:
+    """``x`` as a numpy array (a tensor stays a float32 tensor); ValueError if non-finite."""
+    if isinstance(x, Tensor):
+        return as_float_tensor(x, name)
+    a = np.asarray(x)
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"transition field {name!r} must be numeric, got dtype {a.dtype}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"transition field {name!r} contains NaN or inf")
+    return a
+
+
 def as_float_tensor(x: Any, name: str) -> Tensor:
     """``x`` (numpy, torch, list, bools) as a float32 tensor; ValueError if non-finite.
 
@@ -105,6 +117,23 @@ class ReplayBuffer:
         self._reward = o + a
         self._next_obs = slice(o + a + 1, 2 * o + a + 1)
         self._terminated = 2 * o + a + 1
+        # Where add() writes each field, and the shape of one row of it.
+        self._columns = {
+            "obs": self._obs,
+            "action": self._action,
+            "reward": slice(o + a, o + a + 1),
+            "next_obs": self._next_obs,
+            "terminated": slice(2 * o + a + 1, 2 * o + a + 2),
+        }
+        self._shapes = {
+            "obs": self.obs_shape,
+            "action": (a,),
+            "reward": (),
+            "next_obs": self.obs_shape,
+            "terminated": (),
+        }
+        # A numpy view of CPU storage: numpy inputs are written without a torch round trip.
+        self._host = self.storage.numpy() if self.device.type == "cpu" else None
         self.pos = 0  # next row to write
         self.size = 0  # rows filled
         self.generator = torch.Generator().manual_seed(seed)
@@ -125,41 +154,31 @@ class ReplayBuffer:
         larger than the capacity keeps its last ``capacity`` rows.
         """
         require_keys(batch, ("obs", "action", "reward", "next_obs", "terminated"))
-        obs = as_float_tensor(batch["obs"], "obs")
-        n = obs.shape[0] if obs.dim() > 0 else 0
-        fields = {
-            "obs": (obs, (n, *self.obs_shape)),
-            "action": (as_float_tensor(batch["action"], "action"), (n, self.action_dim)),
-            "reward": (as_float_tensor(batch["reward"], "reward"), (n,)),
-            "next_obs": (as_float_tensor(batch["next_obs"], "next_obs"), (n, *self.obs_shape)),
-            "terminated": (as_float_tensor(batch["terminated"], "terminated"), (n,)),
-        }
-        for name, (t, shape) in fields.items():
-            if tuple(t.shape) != shape:
-                raise ValueError(f"field {name!r} has shape {tuple(t.shape)}, expected {shape}")
-        rows = torch.cat(
-            [
-                obs.reshape(n, -1),
-                fields["action"][0],
-                fields["reward"][0].unsqueeze(1),
-                fields["next_obs"][0].reshape(n, -1),
-                fields["terminated"][0].unsqueeze(1),
-            ],
-            dim=1,
-        )
-        if n > self.capacity:
-            rows = rows[-self.capacity :]
-        self._write(rows.to(self.device))
-        return n
-
-    def _write(self, rows: Tensor) -> None:
-        m = rows.shape[0]
+        fields = {name: _as_array(batch[name], name) for name in self._columns}
+        n = fields["obs"].shape[0] if fields["obs"].ndim > 0 else 0
+        for name, a in fields.items():
+            shape = (n, *self._shapes[name])
+            if tuple(a.shape) != shape:
+                raise ValueError(f"field {name!r} has shape {tuple(a.shape)}, expected {shape}")
+        start = max(n - self.capacity, 0)  # more rows than the capacity: keep the last ones
+        m = n - start
         first = min(m, self.capacity - self.pos)
-        self.storage[self.pos : self.pos + first] = rows[:first]
-        if m > first:
-            self.storage[: m - first] = rows[first:]
+        # Each field goes straight into its columns, wrapping around the end.
+        for name, a in fields.items():
+            cols = self._columns[name]
+            rows = a[start:].reshape(m, -1)
+            self._put(slice(self.pos, self.pos + first), cols, rows[:first])
+            if m > first:
+                self._put(slice(0, m - first), cols, rows[first:])
         self.pos = (self.pos + m) % self.capacity
         self.size = min(self.size + m, self.capacity)
+        return n
+
+    def _put(self, rows: slice, cols: slice, values: np.ndarray | Tensor) -> None:
+        if isinstance(values, Tensor) or self._host is None:
+            self.storage[rows, cols] = torch.as_tensor(values, device=self.device)
+        else:
+            self._host[rows, cols] = values  # numpy casts bools and float64 to float32
 
     def sample(self, batch_size: int) -> dict[str, Tensor]:
         """``batch_size`` transitions drawn uniformly with replacement (as SB3).
