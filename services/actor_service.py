@@ -10,9 +10,9 @@ Before its first batch the actor asks the learner for its latest weights
 (``bpp/<run>/weights/latest``), retrying with a back-off and logging
 "waiting for the learner at <endpoint>" every few seconds. After that it
 never blocks on the learner, with one exception that is the definition of
-synchronous PPO (``ppo.max_policy_lag = 0``): once it has sent a rollout
-segment for version ``v`` it waits for a newer version before collecting
-again, since the learner would drop more data of version ``v``.
+PPO: once it has sent ``ppo.max_policy_lag + 1`` rollout segments with
+version ``v`` (one, for synchronous PPO) it waits for a newer version
+before collecting again, since the learner could not use more data of ``v``.
 
 **Warm-up.** SAC acts uniformly at random until the learner's first update
 (weights version 0 means "not trained yet"), so ``sac.learning_starts``
@@ -108,7 +108,8 @@ class ActorService:
             steps_per_batch = config.ppo.n_steps if ppo else config.actor.steps_per_batch
         self.steps_per_batch = steps_per_batch
         self.seq = 0
-        self.sent_version: tuple[int, int] | None = None  # PPO sync: last segment's version
+        # PPO: how many segments went out with the weights in use.
+        self.sent: tuple[tuple[int, int], int] = ((-1, -1), 0)
         self.weights_rejected: dict[str, int] = {}
         self.weights_loaded = 0
         self.eval_version: tuple[int, int] | None = None
@@ -187,11 +188,17 @@ class ActorService:
             self.transport.put(channel, self.name, payload)
 
     def must_wait(self) -> bool:
-        """Synchronous PPO: a segment of the current version is out; wait for newer weights."""
+        """PPO: ``max_policy_lag + 1`` segments went out with these weights; wait for newer.
+
+        Synchronous PPO (lag 0) sends one segment per version; with lag ``k``
+        an actor collects ``k`` more while the learner trains, which is as far
+        ahead as the learner can still use.
+        """
+        version, count = self.sent
         return (
             self.config.algo == "ppo"
-            and self.config.ppo.max_policy_lag == 0
-            and self.sent_version == self.version
+            and version == self.version
+            and count > self.config.ppo.max_policy_lag
         )
 
     def step(self) -> TransitionBatch | None:
@@ -209,7 +216,8 @@ class ActorService:
         self._send("transitions", encode_transitions(batch, self.config.run_id))
         if batch.episode_return.size:
             self._send("episodes", encode_episodes(self._episode_report(batch), self.config.run_id))
-        self.sent_version = self.version
+        version, count = self.sent
+        self.sent = (self.version, count + 1 if version == self.version else 1)
         return batch
 
     def _episode_report(self, batch: TransitionBatch) -> EpisodeReport:

@@ -388,8 +388,9 @@ class LearnerService:
     # ---- the loop -----------------------------------------------------------------
     @property
     def steps(self) -> int:
-        """Env steps consumed: transitions received (valid ones, stale PPO data included)."""
-        return self.learner.transitions_received
+        """Env steps consumed: transitions kept for training (PPO's stale and overflow
+        samples, received but dropped, do not count; ``transitions_received`` has all)."""
+        return self.learner.algo.num_timesteps
 
     @property
     def done(self) -> bool:
