@@ -47,6 +47,8 @@ __all__ = [
     "WahbaProblems",
     "sample_problems",
     "score_quaternions",
+    "wahba_action_space",
+    "wahba_observation_space",
     "wahba_streams",
 ]
 
@@ -188,12 +190,14 @@ def score_quaternions(action: Any, q_true: np.ndarray) -> tuple[np.ndarray, np.n
     return reward, angle
 
 
-def _observation_space(config: WahbaConfig) -> gym.spaces.Box:
+def wahba_observation_space(config: WahbaConfig) -> gym.spaces.Box:
+    """One problem's observation space: ``(2, 3, n_matches)`` float32."""
     # |u_i| = 1 exactly; |v_i| exceeds 1 only through the unbounded noise.
     return gym.spaces.Box(-np.inf, np.inf, shape=(2, 3, config.n_matches), dtype=np.float32)
 
 
-def _action_space() -> gym.spaces.Box:
+def wahba_action_space() -> gym.spaces.Box:
+    """The action space: a quaternion in ``[-1, 1]^4`` (normalised when applied)."""
     return gym.spaces.Box(-1.0, 1.0, shape=(ROTATION_ACTION_DIM,), dtype=np.float32)
 
 
@@ -214,8 +218,8 @@ class WahbaEnv(gym.Env):
 
     def __init__(self, config: WahbaConfig | None = None, seed: int | None = None) -> None:
         self.config = config if config is not None else WahbaConfig()
-        self.observation_space = _observation_space(self.config)
-        self.action_space = _action_space()
+        self.observation_space = wahba_observation_space(self.config)
+        self.action_space = wahba_action_space()
         self._pending_seed = seed
         self._streams: tuple[np.random.Generator, np.random.Generator] | None = None
         self._problem: WahbaProblems | None = None
@@ -268,8 +272,8 @@ class WahbaBatch:
             raise ValueError(f"WahbaBatch batch_size must be >= 1, got {batch_size}")
         self.batch_size = batch_size
         self.config = config if config is not None else WahbaConfig()
-        self.single_observation_space = _observation_space(self.config)
-        self.single_action_space = _action_space()
+        self.single_observation_space = wahba_observation_space(self.config)
+        self.single_action_space = wahba_action_space()
         self.observation_space = gym.vector.utils.batch_space(
             self.single_observation_space, batch_size
         )

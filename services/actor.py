@@ -45,6 +45,7 @@ __all__ = [
     "episode_seed",
     "evaluate",
     "run_episodes",
+    "sent_obs_shape",
     "summarize",
     "wahba_points",
 ]
@@ -54,6 +55,11 @@ def wahba_points(obs: np.ndarray) -> np.ndarray:
     """``(..., 2, 3, N)`` Wahba pairs as ``(..., N, 6)`` points ``[u_j, v_j]``, float32."""
     moved = np.moveaxis(obs, -1, -3)  # (..., N, 2, 3)
     return np.ascontiguousarray(moved.reshape(*moved.shape[:-2], 6), dtype=np.float32)
+
+
+def sent_obs_shape(raw_shape: Sequence[int], wahba: bool) -> tuple[int, ...]:
+    """The shape of one observation as actors send it: Wahba's ``(2, 3, N)`` as ``(N, 6)``."""
+    return (int(raw_shape[-1]), 6) if wahba else tuple(int(s) for s in raw_shape)
 
 
 def episode_seed(seed: int, actor_index: int, env_index: int, episode: int) -> int:
@@ -109,8 +115,7 @@ class EnvGroup:
         )
         self.single_action_space = first.single_action_space if self.batched else first.action_space
         self.wahba = self.batched or isinstance(first, WahbaEnv)
-        raw_shape = self.single_observation_space.shape
-        self.obs_shape = (raw_shape[-1], 6) if self.wahba else tuple(raw_shape)
+        self.obs_shape = sent_obs_shape(self.single_observation_space.shape, self.wahba)
         self.seed = seed
         self.actor_index = actor_index
         # Index of the current (or next) episode of each env; a WahbaBatch counts batches.

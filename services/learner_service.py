@@ -59,7 +59,8 @@ import yaml
 
 from envs import WahbaBatch, make_from_config
 from envs.factory import WAHBA
-from services.actor import EnvGroup, Episodes, evaluate, summarize
+from envs.spaces import spaces_from_config
+from services.actor import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from services.config import ConfigError, RunConfig
 from services.learner import Learner
@@ -129,17 +130,10 @@ def build_eval_group(config: RunConfig) -> EnvGroup:
 
 
 def env_spaces(config: RunConfig) -> tuple[tuple[int, ...], gym.spaces.Box]:
-    """``(obs_shape, action_space)`` of one env as actors send it (Wahba: ``(N, 6)`` points).
-
-    Builds one env and closes it again; for Wahba that costs nothing, for a
-    ManiSkill task it loads the scene once.
-    """
-    built = make_from_config(config.env.model_copy(update={"num_envs": 1}))
-    group = EnvGroup(built if isinstance(built, WahbaBatch) else [built], config.seed)
-    try:
-        return tuple(group.obs_shape), group.single_action_space
-    finally:
-        group.close()
+    """``(obs_shape, action_space)`` of one env as actors send it (Wahba: ``(N, 6)`` points),
+    from the config alone: the learner builds no env (no SAPIEN scene)."""
+    obs_space, action_space = spaces_from_config(config.env)
+    return sent_obs_shape(obs_space.shape, config.env.name == WAHBA), action_space
 
 
 def quaternion_slot(config: RunConfig) -> tuple[int, int] | None:

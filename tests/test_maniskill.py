@@ -421,3 +421,21 @@ def test_failed_reset_of_built_env_names_the_task(reach_pose, monkeypatch) -> No
     monkeypatch.setattr(reach_pose.env, "reset", broken_reset)
     with pytest.raises(RuntimeError, match=r"reset of ManiSkill task 'ReachPose-v1' failed"):
         reach_pose.reset(seed=0)
+
+
+@sim
+@pytest.mark.parametrize("task", envs.MANISKILL_TASKS)
+@pytest.mark.parametrize("mode", ["delta", "next_best_pose"])
+def test_spaces_from_config_match_the_built_env(task, mode):
+    from envs import EnvConfig, make_from_config
+    from envs.spaces import spaces_from_config
+
+    config = EnvConfig(name=task, action_mode=mode)
+    obs, action = spaces_from_config(config)
+    env = make_from_config(config)
+    try:
+        assert env.observation_space.shape == obs.shape
+        np.testing.assert_array_equal(env.action_space.low, action.low)
+        np.testing.assert_array_equal(env.action_space.high, action.high)
+    finally:
+        env.close()

@@ -186,3 +186,13 @@ def test_factory_builds_single_and_batched_wahba() -> None:
         envs.make("bpp/Wahba-v0", wahba={"n_matches": 1})
     with pytest.raises(ValueError, match="extra"):
         envs.make("bpp/Wahba-v0", wahba={"n_match": 10})
+
+
+def test_spaces_from_config_match_the_built_wahba_env():
+    from envs import EnvConfig, make_from_config
+    from envs.spaces import spaces_from_config
+
+    config = EnvConfig(wahba={"n_matches": 7})
+    obs, action = spaces_from_config(config)
+    env = make_from_config(config)
+    assert env.observation_space == obs and env.action_space == action

@@ -1,0 +1,47 @@
+"""The spaces of an environment, from its config alone: no simulator is built.
+
+A learner needs the observation shape and the action space of the envs its
+actors step, but not the envs: a ManiSkill learner need not load a SAPIEN
+scene. :func:`spaces_from_config` gives what ``make_from_config(config)``
+would report for one env. The ManiSkill state sizes are those of the pinned
+mani-skill release; ``tests/test_maniskill.py`` checks them against the real
+envs.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from envs.factory import WAHBA, EnvConfig
+from envs.maniskill.layout import POSE_ACTION_DIM, POSE_ACTION_LAYOUT
+from envs.wahba import wahba_action_space, wahba_observation_space
+
+__all__ = ["STATE_OBS_DIM", "spaces_from_config"]
+
+#: Size of the ``obs_mode="state"`` observation of each ManiSkill task (mani-skill 3.0.1).
+STATE_OBS_DIM = {
+    "ReachPose-v1": 32,
+    "PickCube-v1": 42,
+    "LiftPegUpright-v1": 32,
+    "PegInsertionSide-v1": 43,
+}
+
+
+def spaces_from_config(config: EnvConfig) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """``(observation_space, action_space)`` of one env of ``config`` (no batch dimension).
+
+    Wahba: the ``(2, 3, N)`` vector pairs and a quaternion. ManiSkill: the
+    state vector and the 8-D pose action, whose translation bounds are the
+    workspace in ``next_best_pose`` mode and ``[-1, 1]`` in ``delta`` mode.
+    """
+    if config.name == WAHBA:
+        return wahba_observation_space(config.wahba), wahba_action_space()
+    obs = gym.spaces.Box(-np.inf, np.inf, shape=(STATE_OBS_DIM[config.name],), dtype=np.float32)
+    low = np.full(POSE_ACTION_DIM, -1.0, dtype=np.float32)
+    high = np.full(POSE_ACTION_DIM, 1.0, dtype=np.float32)
+    if config.resolved_action_mode == "next_best_pose":
+        pose = config.maniskill.pose_action
+        low[POSE_ACTION_LAYOUT.translation] = pose.workspace_low
+        high[POSE_ACTION_LAYOUT.translation] = pose.workspace_high
+    return obs, gym.spaces.Box(low, high, dtype=np.float32)
