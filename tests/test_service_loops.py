@@ -1,0 +1,173 @@
+"""The actor and learner services joined by the in-process transport: the counters,
+the rate limiter, the evaluation path and the weights rules, without processes."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from services.actor_service import ActorService
+from services.config import validate_config
+from services.learner_service import LearnerService
+from services.messages import TransitionBatch
+from services.transport import InProcessHub, InProcessTransport
+from services.wire import encode_transitions, encode_weights
+
+NET = {
+    "encoder": "pointnet",
+    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
+    "hidden": [8],
+}
+
+
+def config(tmp_path, algo="sac", **top):
+    head = "bpp_rotation" if algo == "sac" else "gpp_rotation"
+    return validate_config(
+        {
+            "run_id": "loop",
+            "seed": 2,
+            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
+            "algo": algo,
+            "head": {"kind": head},
+            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 8, "net": NET},
+            "ppo": {"n_steps": 4, "batch_size": 8, "n_epochs": 1, "net": NET},
+            "eval_every": 0,
+            "eval_episodes": 6,
+            "log_every": 8,
+            "output_dir": str(tmp_path),
+            "progress": False,
+            "actor": {"steps_per_batch": 2},
+            **top,
+        }
+    )
+
+
+def pair(cfg, **learner_kw):
+    hub = InProcessHub()
+    actor = ActorService(cfg, InProcessTransport(cfg.run_id, hub), 0, threaded_outbox=False)
+    learner = LearnerService(
+        cfg,
+        InProcessTransport(cfg.run_id, hub),
+        spaces=(actor.actor.obs_shape, actor.actor.action_space),
+        **learner_kw,
+    )
+    return hub, actor, learner
+
+
+def test_a_rejected_batch_changes_nothing_but_its_counter(tmp_path):
+    cfg = config(tmp_path)
+    hub, actor, learner = pair(cfg)
+    good = actor.step()
+    learner.drain()
+    before = (len(learner.learner.algo.replay), learner.steps, learner.learner.version)
+    before_storage = learner.learner.algo.replay.storage.clone()
+    bad = dataclasses.replace(good, seq=7, reward=np.full_like(good.reward, np.nan))
+    stranger = InProcessTransport(cfg.run_id, hub)
+    stranger.put("transitions", "actor0", encode_transitions(bad, cfg.run_id))
+    stranger.put("transitions", "actor0", b"not a frame" * 8)
+    stranger.put("transitions", "actor9", encode_transitions(good, cfg.run_id))  # id != key
+    learner.drain()
+    after = (len(learner.learner.algo.replay), learner.steps, learner.learner.version)
+    assert after == before
+    assert np.array_equal(learner.learner.algo.replay.storage, before_storage)
+    m = learner.metrics()
+    assert m["rejected_total"] == 3
+    assert m["rejected/non_finite"] == 1 and m["rejected/bad_magic"] == 1
+    assert m["rejected/bad_actor_id"] == 1
+    assert m["lost/gaps"] == 0  # rejected batches do not move the sequence
+
+
+def test_sequence_gaps_are_lost_batches_and_a_full_queue_drops_its_oldest(tmp_path):
+    cfg = config(tmp_path, learner={"ingest_queue": 2})
+    hub, actor, learner = pair(cfg)
+    batches = [actor.step() for _ in range(5)]  # seq 0..4, all queued: the queue keeps 2
+    assert learner.ingest.dropped_queue == 3
+    learner.drain()
+    stranger = InProcessTransport(cfg.run_id, hub)
+    skipped = dataclasses.replace(batches[-1], seq=9)  # 5..8 never arrived
+    stranger.put("transitions", "actor0", encode_transitions(skipped, cfg.run_id))
+    m = learner.metrics()
+    assert m["dropped/queue"] == 3 and m["lost/gaps"] == 4 and m["batches_received"] == 6
+
+
+def test_the_rate_limiter_holds_the_replay_ratio_and_stops_taking_data_when_owed(tmp_path):
+    cfg = config(
+        tmp_path, sac={**config(tmp_path).sac.model_dump(), "replay_ratio": 0.5},
+        learner={"max_backlog": 4},
+    )  # fmt: skip
+    _, actor, learner = pair(cfg)
+    for _ in range(10):
+        actor.step()  # 40 transitions queued, learner idle
+    learner.drain()
+    # It took data only until it owed more than 4 updates: 8 warm-up + 12 transitions.
+    assert learner.owed_updates() > 4 and learner.steps < 40
+    while learner.owed_updates():
+        learner.train_due()
+        learner.drain()
+    assert learner.steps == 40 and learner.learner.version == (40 - 8) // 2
+
+
+def test_eval_actor_reports_become_eval_records(tmp_path):
+    from services.learner_service import build_eval_group
+
+    cfg = config(tmp_path)
+    hub = InProcessHub()
+    learner = LearnerService(cfg, InProcessTransport(cfg.run_id, hub))
+    evaluator = ActorService(
+        cfg, InProcessTransport(cfg.run_id, hub), 3, evaluation=True, threaded_outbox=False
+    )
+    group = build_eval_group(cfg)
+    assert evaluator.wait_for_weights(stop=_Never())
+    assert evaluator.evaluate_newest(group)
+    assert not evaluator.evaluate_newest(group)  # nothing newer to evaluate
+    learner.after_step(learner.steps)
+    (record,) = [
+        json.loads(line)
+        for line in (cfg.run_dir / "metrics.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "eval"
+    ]
+    assert record["source"] == "actor3" and record["version"] == 0
+    assert np.isfinite(record["angle_error_deg"]) and record["length_mean"] == 1.0
+
+
+class _Never:
+    def is_set(self):
+        return False
+
+    def wait(self, timeout):
+        return False
+
+
+def test_actor_follows_a_restarted_learner_and_refuses_forged_weights(tmp_path):
+    cfg = config(tmp_path)
+    _, actor, learner = pair(cfg)
+    actor.step()
+    assert actor.version == (0, 0)
+    weights = learner.learner.weights(incarnation=0)
+    older = dataclasses.replace(weights, version=5, incarnation=0)
+    actor._on_weights(encode_weights(older, cfg.run_id))
+    actor._apply_newest()
+    assert actor.version == (0, 5)
+    restarted = dataclasses.replace(weights, version=1, incarnation=1)
+    actor._on_weights(encode_weights(restarted, cfg.run_id))
+    actor._apply_newest()
+    assert actor.version == (1, 1)  # a newer incarnation wins with a lower version
+    stale = dataclasses.replace(weights, version=9, incarnation=0)
+    actor._on_weights(encode_weights(stale, cfg.run_id))
+    assert not actor._apply_newest() and actor.version == (1, 1)
+    forged = dataclasses.replace(weights, version=10, incarnation=1, data=weights.data * np.nan)
+    actor._on_weights(encode_weights(forged, cfg.run_id))
+    assert actor.version == (1, 1) and actor.metrics()["rejected_weights/non_finite"] == 1
+
+
+@pytest.mark.parametrize("lag", [0, 1])
+def test_ppo_actor_sends_lag_plus_one_segments_per_version(tmp_path, lag):
+    cfg = config(tmp_path, "ppo", ppo={**config(tmp_path).ppo.model_dump(), "max_policy_lag": lag})
+    _, actor, learner = pair(cfg)
+    sent = [actor.step() for _ in range(lag + 2)]
+    assert all(isinstance(b, TransitionBatch) for b in sent[: lag + 1])
+    assert sent[lag + 1] is None  # waits for newer weights
+    learner.step()  # a rollout (one segment of 4 x 2) is full: train, publish version 1
+    assert learner.learner.version == 1
+    assert isinstance(actor.step(), TransitionBatch) and actor.version == (0, 1)
