@@ -19,7 +19,8 @@
 
 Trials alternate between the candidates so that all see the same machine
 load (for SAC, each trial in a fresh process); the printed rates are
-medians over trials.
+medians over trials (for SAC also the best trial), and a SAC trial's rate is
+that of its fastest block of 10 updates.
 
 Run: ``.venv/bin/python benchmarks/learner_speed.py [--only sac,heads] [--trials 5] [--threads 1]
 [--sac-warmup 20]``; ``--sac-warmup 1000`` times the steady state of a long run (see
@@ -29,6 +30,7 @@ Run: ``.venv/bin/python benchmarks/learner_speed.py [--only sac,heads] [--trials
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import statistics
 import subprocess
@@ -84,29 +86,42 @@ SAC_TRIALS = ("ours", "sb3", "gemms")
 BENCHMARKS = ("sac", "ppo", "heads", "ppo-bpp", "pointnet")
 
 
+#: Updates per timed block of a SAC trial.
+SAC_BLOCK = 10
+
+
+def best_block_rate(train: Callable[[int], object], steps: int) -> float:
+    """Updates/s of ``train(SAC_BLOCK)`` over its fastest block, of ``steps // SAC_BLOCK``.
+
+    The fastest block is the one least disturbed by other load on the machine.
+    """
+    best = min(timed(lambda: train(SAC_BLOCK)) for _ in range(max(steps // SAC_BLOCK, 1)))
+    return SAC_BLOCK / best
+
+
 def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
     """Updates/s of one implementation, built, warmed up (``warmup`` updates) and timed here.
 
     ``which`` is ``"ours"``, ``"sb3"`` or ``"gemms"`` (an update that did
-    nothing but its :data:`SAC_GEMMS` products).
+    nothing but its :data:`SAC_GEMMS` products); see :func:`best_block_rate`.
     """
     torch.manual_seed(0)
     if which == "gemms":
         a, b = torch.randn(256, 256), torch.randn(256, 256)
 
-        def gemms_only() -> None:
-            for _ in range(steps * SAC_GEMMS):
+        def gemms_only(updates: int) -> None:
+            for _ in range(updates * SAC_GEMMS):
                 torch.mm(a, b)
 
         torch.mm(a, b)
-        return steps / timed(gemms_only)
+        return best_block_rate(gemms_only, steps)
     data = random_transitions(np.random.default_rng(0), N_DATA)
     if which == "ours":
         # Same actions in env units (Pendulum's box is [-2, 2]).
         ours = SAC((OBS_DIM,), TanhGaussianHead(ACT_DIM, -2.0, 2.0), SACConfig())
         ours.add({**data, "action": 2.0 * data["action"]})
         ours.train(warmup)
-        return steps / timed(lambda: ours.train(steps))
+        return best_block_rate(ours.train, steps)
     if which != "sb3":
         raise ValueError(
             f"unknown SAC trial {which!r}; allowed: {', '.join(map(repr, SAC_TRIALS))}"
@@ -131,11 +146,11 @@ def sac_trial(which: str, steps: int, warmup: int = 20) -> float:
             [{}],
         )
     theirs.train(gradient_steps=warmup, batch_size=256)
-    return steps / timed(lambda: theirs.train(gradient_steps=steps, batch_size=256))
+    return best_block_rate(lambda n: theirs.train(gradient_steps=n, batch_size=256), steps)
 
 
-def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> dict[str, float]:
-    """Median updates/s of each of :data:`SAC_TRIALS`.
+def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> dict[str, list[float]]:
+    """Updates/s of each of :data:`SAC_TRIALS`, one per trial.
 
     Every trial is a fresh process (this script with ``--sac-trial``), run in
     turn: in one shared process each learner slowed the other down, by up to
@@ -152,7 +167,7 @@ def bench_sac(steps: int, trials: int, threads: int, warmup: int) -> dict[str, f
             if done.returncode != 0:
                 raise RuntimeError(f"SAC trial {which!r} failed:\n{done.stderr.strip()}")
             rate.append(float(done.stdout.split()[-1]))
-    return {which: statistics.median(rate) for which, rate in rates.items()}
+    return rates
 
 
 def bench_ppo(
@@ -229,7 +244,9 @@ def bench_ppo_bpp(trials: int) -> tuple[float, float]:
     """Our PPO's ms per minibatch (64) with the BPP rotation head: ``ent_coef`` 0 and 0.01.
 
     Obs 8, SB3's 64x64 tanh network, a 2048-sample rollout of unit quaternions
-    sampled by the policy itself, 10 epochs per ``train()``.
+    sampled by the policy itself, 10 epochs per ``train()``. Every trial
+    starts both learners from the same initial state, so that they time the
+    same parameters (the normaliser's cost depends on the dispersions).
     """
     from bpp.distributions.pose import BinghamRotationHead
 
@@ -251,11 +268,12 @@ def bench_ppo_bpp(trials: int) -> tuple[float, float]:
             "log_prob": log_prob.numpy()[:, None],
             "value": value.numpy()[:, None],
         }
-        learners.append((ppo, segment))
+        learners.append((ppo, segment, copy.deepcopy(ppo.state_dict())))
     minibatches = PPOConfig().n_epochs * math.ceil(n / PPOConfig().batch_size)
     times: list[list[float]] = [[], []]
     for _ in range(trials):
-        for spent, (ppo, segment) in zip(times, learners, strict=True):
+        for spent, (ppo, segment, initial) in zip(times, learners, strict=True):
+            ppo.load_state_dict(initial)
             ppo.add({**segment, "policy_version": ppo.version})
             spent.append(timed(ppo.train) / minibatches * 1e3)
     return statistics.median(times[0]), statistics.median(times[1])
@@ -320,15 +338,17 @@ def main() -> None:
     print(f"threads={args.threads} trials={args.trials} (medians)")
     if "sac" in only:
         sac = bench_sac(args.sac_steps, args.trials, args.threads, args.sac_warmup)
-        ours, theirs, floor = sac["ours"], sac["sb3"], sac["gemms"]
-        print(
-            f"SAC 256x256 batch 256   ours {ours:8.1f} updates/s   SB3 {theirs:8.1f} updates/s"
-            f"   ratio {ours / theirs:5.2f}x   (timed after {args.sac_warmup} updates)"
-        )
-        print(
-            f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "
-            f"{floor:6.1f} updates/s = {floor / theirs:4.2f}x SB3"
-        )
+        for name, pick in (("median", statistics.median), ("best", max)):
+            ours, theirs, floor = (pick(sac[k]) for k in ("ours", "sb3", "gemms"))
+            print(
+                f"SAC 256x256 batch 256 ({name:6s})  ours {ours:8.1f} updates/s   SB3"
+                f" {theirs:8.1f} updates/s   ratio {ours / theirs:5.2f}x   (timed after"
+                f" {args.sac_warmup} updates)"
+            )
+            print(
+                f"  bound: the update's {SAC_GEMMS} 256^3 matrix products alone run at "
+                f"{floor:6.1f} updates/s = {floor / theirs:4.2f}x SB3"
+            )
     if "ppo" in only:
         for hidden in ((64, 64), (256, 256)):
             ours, theirs = bench_ppo(data, hidden, args.trials)
