@@ -172,18 +172,19 @@ def test_rsample_rebuilds_the_samples_that_sample_draws():
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
-@pytest.mark.parametrize("first_round", [1, 16])
-def test_torch_sampler_is_exact_in_both_phases(first_round, monkeypatch):
+@pytest.mark.parametrize("first_round", [1, kent.FIRST_ROUND])
+def test_torch_sampler_is_exact_in_both_phases(first_round):
     """Counts follow the exact acceptance rate and moments the exact ones.
 
-    With a first round of one proposal about half the rows go on to the
-    compacted later rounds, so both phases are exercised.
+    With a first round of one proposal (the CPU's default) about half the rows
+    go on to the compacted later rounds; with the masked round of other
+    devices almost none do.
     """
-    monkeypatch.setattr(kent, "FIRST_ROUND", first_round)
     n = 20_000
     d, z, b, _ = rows((-50.0, -10.0, -1.0), 1, torch.float64, seed=3)
     z, b = z.expand(n, 3), b.expand(n)
-    eps, proposals = kent.sample_standard_normals(z, b, torch.Generator().manual_seed(4))
+    gen = torch.Generator().manual_seed(4)
+    eps, proposals = kent.sample_standard_normals(z, b, gen, first_round=first_round)
     assert eps.shape == (4, n) and proposals.shape == (n,) and bool((proposals >= 1).all())
     rate = float(d.acceptance_rate[0])
     empirical = 1.0 / float(proposals.double().mean())
@@ -194,9 +195,13 @@ def test_torch_sampler_is_exact_in_both_phases(first_round, monkeypatch):
     assert bool(((w2.mean(1) - exact).abs() < 4 * w2.std(1) / math.sqrt(n)).all())
 
 
-def test_torch_sampler_empty_batch():
-    eps, proposals = kent.sample_standard_normals(torch.zeros(0, 3), torch.ones(0))
+@pytest.mark.parametrize("first_round", [1, kent.FIRST_ROUND])
+def test_torch_sampler_empty_batch(first_round):
+    z, b = torch.zeros(0, 3), torch.ones(0)
+    eps, proposals = kent.sample_standard_normals(z, b, first_round=first_round)
     assert eps.shape == (4, 0) and proposals.shape == (0,)
+    with pytest.raises(ValueError, match="first_round"):
+        kent.sample_standard_normals(z, b, first_round=0)
 
 
 @cuda

@@ -33,13 +33,13 @@ from torch import Tensor
 from bpp import kernels
 
 LOG_SURFACE_AREA = math.log(2.0 * math.pi**2)
-#: Proposal rounds before the sampler gives up with an error (over 2400
+#: Proposal rounds before the sampler gives up with an error (over 2300
 #: proposals per row by then, so a valid envelope never gets near this).
 MAX_ROUNDS = 40
-#: Proposals per row in the torch sampler's first round (all rows at once,
-#: no host synchronisation) and per pending row in each later round.
+#: Proposals per row in the torch sampler's first round off the CPU (all rows
+#: at once, no host synchronisation), and the most per pending row in a round.
 FIRST_ROUND = 16
-LATER_ROUNDS = 64
+MAX_PER_ROW = 64
 
 
 def native_available(*tensors: Tensor) -> bool:
@@ -164,22 +164,34 @@ def sample(
 
 
 def sample_standard_normals(
-    z: Tensor, b: Tensor, generator: torch.Generator | None = None
+    z: Tensor,
+    b: Tensor,
+    generator: torch.Generator | None = None,
+    first_round: int | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Accepted proposal noises ``eps`` ``(4, n)`` and proposal counts ``(n,)``.
 
     ``z`` is ``(n, 3)`` and ``b`` is ``(n,)``; one accepted sample is drawn
-    per row. The first round gives every row :data:`FIRST_ROUND` i.i.d.
+    per row. The first round gives every row ``first_round`` i.i.d.
     proposals at once and keeps the first accepted one, with masks and fixed
-    shapes, so that it runs without a host synchronisation on any device.
-    With an acceptance rate of at least 0.447 a row is left pending with
-    probability below 1e-4, and one check (the only synchronisation) finds
-    out. Rows still pending then get 64 proposals per round, compacted, up to
-    :data:`MAX_ROUNDS` rounds in all; keeping the first accepted proposal of
+    shapes: no host synchronisation. Then one check finds out whether any row
+    is left, and rows still pending get four times as many proposals per
+    round as in the one before (at most :data:`MAX_PER_ROW`), compacted, up to
+    :data:`MAX_ROUNDS` rounds in all. Keeping the first accepted proposal of
     each row's own sequence is the same as proposing one at a time, so the
     samples are exact. After :data:`MAX_ROUNDS` rounds a ``RuntimeError``
     names the offending dispersions.
+
+    ``first_round`` defaults to 1 on the CPU, where synchronising is free and
+    fewer proposals are cheaper, and to :data:`FIRST_ROUND` elsewhere: with an
+    acceptance rate of at least 0.447 a row is then left pending with
+    probability below 1e-4, so a batch almost always finishes with that one
+    check as its only synchronisation.
     """
+    if first_round is None:
+        first_round = 1 if z.device.type == "cpu" else FIRST_ROUND
+    if first_round < 1:
+        raise ValueError(f"first_round must be >= 1, got {first_round}")
     with torch.no_grad():
         # Per-row constants, component-first so that one gather compacts them:
         # rows 0-2 lambda_i, 3-5 1/(1 + 2 lambda_i / b), 6 2/b, 7 -log M*(b).
@@ -194,12 +206,11 @@ def sample_standard_normals(
             ]
         )
 
-        def propose(rows: Tensor, per_row: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-            """``per_row`` proposals for each column of ``rows``: the first accepted one.
+        def propose(rows: Tensor, per_row: int) -> tuple[Tensor, Tensor, Tensor]:
+            """``per_row`` proposals for each of the ``m`` columns of ``rows``.
 
-            Returns the proposals ``(4, m, per_row)``, whether any was accepted
-            ``(m,)``, the index of the first accepted one ``(m,)`` (0 where
-            none was) and its noise ``(4, m)``.
+            Returns whether any was accepted ``(m,)``, the index of the first
+            accepted one ``(m,)`` (0 where none was) and its noise ``(4, m)``.
             """
             m = rows.shape[1]
             e = torch.randn(4, m, per_row, dtype=z.dtype, device=z.device, generator=generator)
@@ -215,20 +226,22 @@ def sample_standard_normals(
             chosen = e.gather(2, first.expand(4, m)[..., None])[..., 0]
             return accepted.any(-1), first, chosen
 
-        done, first, eps = propose(rows, FIRST_ROUND)
-        proposals = torch.where(done, first + 1, FIRST_ROUND)
+        done, first, eps = propose(rows, first_round)
+        proposals = torch.where(done, first + 1, first_round)
         if bool(done.all()):
             return eps, proposals
         pending = (~done).nonzero()[:, 0]
         rows = rows[:, pending]
+        per_row = first_round
         for _ in range(MAX_ROUNDS - 1):
-            done, first, chosen = propose(rows, LATER_ROUNDS)
+            per_row = min(4 * per_row, MAX_PER_ROW)
+            done, first, chosen = propose(rows, per_row)
             hit = done.nonzero()[:, 0]
             eps[:, pending[hit]] = chosen[:, hit]
             proposals[pending[hit]] += first[hit] + 1
             miss = (~done).nonzero()[:, 0]
             pending = pending[miss]
-            proposals[pending] += LATER_ROUNDS
+            proposals[pending] += per_row
             rows = rows[:, miss]
             if pending.numel() == 0:
                 return eps, proposals
