@@ -285,7 +285,7 @@ def test_score_corrected_mean():
     theta = torch.zeros(3, requires_grad=True)
     score = theta - theta.detach()
     out = score_corrected_mean(loss, score)
-    assert float(out) == pytest.approx(3.0)
+    assert float(out.detach()) == pytest.approx(3.0)
     g_loss, g_theta = torch.autograd.grad(out, (loss, theta))
     assert torch.allclose(g_loss, torch.full((3,), 1 / 3))
     # Each row's loss minus the mean of the others, over B.
