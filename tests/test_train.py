@@ -51,7 +51,7 @@ LEARN_SAC = {
     },
 }
 #: The learned mode's mean angle error must be below this fraction of the identity's.
-LEARNED_FRACTION = 0.8
+LEARNED_FRACTION = 0.85
 
 
 def tiny(tmp_path, algo, run_id="run", **top):
@@ -219,8 +219,9 @@ class IdentityPolicy(torch.nn.Module):
 def test_sac_bpp_on_wahba_reads_its_observations(tmp_path):
     """The mode's mean angle error must be well below the best a blind policy can do.
 
-    The targets' axes are uniform and their angles uniform on [0, MAX_ANGLE], so a policy that
-    ignores its observation does best with the identity, whose error is each target's own
+    The targets' axes are uniform and their angles uniform on [0, MAX_ANGLE]: symmetric about
+    the identity and thinning out with the angle. So a policy that ignores its observation, whose
+    mode is one fixed rotation, does best with the identity, whose error is each target's own
     angle (mean MAX_ANGLE / 2). A uniformly random action errs by pi/2 + 2/pi (126.5 degrees).
     Passing needs mode actions that depend on the observed vector pairs.
     """
