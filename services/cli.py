@@ -18,7 +18,9 @@ import logging
 import math
 import os
 import sys
+import threading
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from services.config import ConfigError, RunConfig, describe_env_overrides, load_config
 
@@ -36,6 +38,17 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a config field, e.g. --set sac.batch_size=64 (repeatable; "
         "wins over BPP_SAC__BATCH_SIZE=64-style environment variables)",
+    )
+
+
+def _add_resume_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--resume | --overwrite``: what to do with a run directory that already holds a run."""
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--resume", action="store_true", help="continue the run from its latest checkpoint"
+    )
+    mode.add_argument(
+        "--overwrite", action="store_true", help="delete an existing run of this run_id first"
     )
 
 
@@ -59,13 +72,7 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
         description="Train in a single process. Outputs go to <output_dir>/<run_id>.",
     )
     _add_config_arguments(train)
-    mode = train.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--resume", action="store_true", help="continue the run from its latest checkpoint"
-    )
-    mode.add_argument(
-        "--overwrite", action="store_true", help="delete an existing run of this run_id first"
-    )
+    _add_resume_arguments(train)
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -132,39 +139,44 @@ def _add_learner(commands: argparse._SubParsersAction) -> None:
         "Exits 0 after total_steps env steps, or after a checkpoint on SIGTERM/Ctrl-C.",
     )
     _add_config_arguments(learner)
-    mode = learner.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--resume", action="store_true", help="continue the run from its latest checkpoint"
-    )
-    mode.add_argument(
-        "--overwrite", action="store_true", help="delete an existing run of this run_id first"
-    )
+    _add_resume_arguments(learner)
+
+
+def _serve(role: str, threads: int, config: RunConfig, body: Callable[..., int]) -> int:
+    """Run ``body(transport, stop)`` as the service process ``role``: logging, signals and a
+    Zenoh session that waits for its router and is closed however ``body`` ends."""
+    from services.process import service_process
+    from services.transport import ZenohTransport
+
+    stop = service_process(role, threads)
+    try:
+        transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
+    except ConnectionError:  # stopped while it waited for the router
+        return 0
+    try:
+        return body(transport, stop)
+    finally:
+        transport.close()
+        logging.getLogger("services").info("%s: closed", role)
 
 
 def _run_learner(args: argparse.Namespace) -> int:
     from services.learner_service import LearnerService
-    from services.process import service_process
-    from services.transport import ZenohTransport
 
     config = _load(args)
-    stop = service_process("learner", config.threads)
-    try:
-        transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
-    except ConnectionError as err:
-        print(f"bpp learner: {err}", file=sys.stderr)
-        return 0 if stop.is_set() else 1
-    try:
+
+    def body(transport: Any, stop: threading.Event) -> int:
         service = LearnerService(config, transport, resume=args.resume, overwrite=args.overwrite)
         try:
             summary = service.run(stop)
         finally:
             service.close()
-    finally:
-        transport.close()
-    if summary is not None:
-        print(f"final eval (mode action): {_format_eval(summary['eval'])}")
-        print(f"run directory: {summary['run_dir']}")
-    return 0
+        if summary is not None:
+            print(f"final eval (mode action): {_format_eval(summary['eval'])}")
+            print(f"run directory: {summary['run_dir']}")
+        return 0
+
+    return _serve("learner", config.threads, config, body)
 
 
 # ---- bpp actor --------------------------------------------------------------------
@@ -204,18 +216,11 @@ def _actor_index(args: argparse.Namespace) -> int:
 def _run_actor(args: argparse.Namespace) -> int:
     from services.actor_service import ActorService
     from services.learner_service import build_eval_group
-    from services.process import service_process
-    from services.transport import ZenohTransport
 
     config = _load(args)
     index = _actor_index(args)
-    stop = service_process(f"actor{index}", config.actor.threads)
-    try:
-        transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
-    except ConnectionError as err:
-        print(f"bpp actor: {err}", file=sys.stderr)
-        return 0 if stop.is_set() else 1
-    try:
+
+    def body(transport: Any, stop: threading.Event) -> int:
         service = ActorService(config, transport, index, evaluation=args.eval)
         eval_group = build_eval_group(config) if args.eval else None
         try:
@@ -224,10 +229,9 @@ def _run_actor(args: argparse.Namespace) -> int:
             service.close()
             if eval_group is not None:
                 eval_group.close()
-    finally:
-        transport.close()
-    logging.getLogger("services").info("actor%d: closed", index)
-    return 0
+        return 0
+
+    return _serve(f"actor{index}", config.actor.threads, config, body)
 
 
 # ---- bpp launch -----------------------------------------------------------------
@@ -261,13 +265,7 @@ def _add_launch(commands: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help=f"the router's endpoint, tcp/HOST:PORT (default {DEFAULT_ROUTER})",
     )
-    mode = launch.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--resume", action="store_true", help="the learner continues from its latest checkpoint"
-    )
-    mode.add_argument(
-        "--overwrite", action="store_true", help="the learner deletes an existing run first"
-    )
+    _add_resume_arguments(launch)
 
 
 def _run_launch(args: argparse.Namespace) -> int:
