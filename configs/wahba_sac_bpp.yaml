@@ -42,6 +42,13 @@ sac:
       head_widths: [64]
       features_dim: 64
     hidden: [64, 64]
+# The service (bpp launch): Wahba's envs are far cheaper than SAC's updates, so
+# unpaced actors would outrun the learner many times over and take its cores
+# on a small machine. Small batches, and at most 2 of them waiting in the
+# learner per actor (flow control; an absent learner is never waited for).
+actor:
+  steps_per_batch: 4
+  max_unconsumed: 2
 total_steps: 15000
 eval_every: 2500
 # An interrupted `make run` continues from here with `make resume`.

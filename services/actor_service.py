@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from typing import Any
@@ -46,6 +47,7 @@ from services.transport import Outbox, Transport
 from services.wire import (
     Limits,
     WireError,
+    decode_metrics,
     decode_weights,
     encode_episodes,
     encode_metrics,
@@ -117,7 +119,12 @@ class ActorService:
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._last_metrics = 0.0
+        self.acked = -1  # our last batch the learner has taken
+        self._acked_at = -math.inf
+        self.paced_s = 0.0  # time spent waiting for the learner (actor.max_unconsumed)
         transport.subscribe_weights(self._on_weights)
+        if config.actor.max_unconsumed is not None:
+            transport.subscribe("acks", self._on_acks)
         transport.declare_alive("actor", self.name)
 
     # ---- weights ------------------------------------------------------------------
@@ -134,6 +141,34 @@ class ActorService:
         with self._lock:
             if self._latest is None or _stamp(weights) > _stamp(self._latest):
                 self._latest = weights
+
+    def _on_acks(self, source: str, payload: bytes) -> None:
+        try:
+            report = decode_metrics(payload, self.config.run_id, self.limits, source=source)
+        except WireError as err:
+            _log.warning("%s: rejected acknowledgements: %s", self.name, err)
+            return
+        seq = report.values.get(self.name)
+        with self._lock:
+            self._acked_at = time.monotonic()
+            if seq is not None:
+                self.acked = int(seq)
+
+    def wait_for_learner(self, stop: Any, ack_timeout_s: float = 2.0) -> None:
+        """Flow control: while more than ``actor.max_unconsumed`` of our batches are
+        waiting in a learner that acknowledged recently, wait; never for an absent one."""
+        window = self.config.actor.max_unconsumed
+        if window is None:
+            return
+        start = time.monotonic()
+        while not stop.is_set():
+            with self._lock:
+                ahead = self.seq - 1 - self.acked
+                live = time.monotonic() - self._acked_at < ack_timeout_s
+            if ahead <= window or not live:
+                break
+            stop.wait(0.002)
+        self.paced_s += time.monotonic() - start
 
     def _apply_newest(self) -> bool:
         with self._lock:
@@ -269,6 +304,7 @@ class ActorService:
             "incarnation": float(self.actor.incarnation),
             "batches_sent": float(self.seq),
             "weights_loaded": float(self.weights_loaded),
+            "paced_s": self.paced_s,
         }
         if self.outbox is not None:
             out["dropped/outbox"] = float(self.outbox.dropped)
@@ -305,8 +341,10 @@ class ActorService:
                     last_eval = now
                 else:
                     stop.wait(0.05)
-            elif self.step() is None:
-                stop.wait(0.002)  # synchronous PPO: newer weights are on their way
+            else:
+                self.wait_for_learner(stop)
+                if self.step() is None:
+                    stop.wait(0.002)  # PPO: newer weights are on their way
             self.publish_metrics(metrics_every)
 
     def close(self) -> None:

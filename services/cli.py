@@ -13,7 +13,6 @@ arguments and ``_run_<name>`` runs it and returns the exit status.
 from __future__ import annotations
 
 import argparse
-import gc
 import logging
 import math
 import os
@@ -127,7 +126,10 @@ def _run_router(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     run_router(config, args.listen or ["tcp/127.0.0.1:7447"], stop)
-    return 0
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # as _serve: closed and flushed; skip the interpreter's slow teardown
 
 
 # ---- bpp learner ------------------------------------------------------------------
@@ -144,20 +146,31 @@ def _add_learner(commands: argparse._SubParsersAction) -> None:
 
 def _serve(role: str, threads: int, config: RunConfig, body: Callable[..., int]) -> int:
     """Run ``body(transport, stop)`` as the service process ``role``: logging, signals and a
-    Zenoh session that waits for its router and is closed however ``body`` ends."""
+    Zenoh session that waits for its router and is closed however ``body`` ends.
+
+    The process then ends at once (``os._exit``) with ``body``'s status: everything is
+    closed and flushed by then, and the interpreter's teardown of torch's modules takes
+    seconds on a busy machine, too long for a service told to stop.
+    """
     from services.process import service_process
     from services.transport import ZenohTransport
 
     stop = service_process(role, threads)
+    status = 1
     try:
         transport = ZenohTransport.open(config.run_id, config.transport, stop=stop)
     except ConnectionError:  # stopped while it waited for the router
-        return 0
-    try:
-        return body(transport, stop)
-    finally:
-        transport.close()
-        logging.getLogger("services").info("%s: closed", role)
+        status = 0
+    else:
+        try:
+            status = body(transport, stop)
+        finally:
+            transport.close()
+            logging.getLogger("services").info("%s: closed", role)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
 
 
 def _run_learner(args: argparse.Namespace) -> int:
@@ -337,11 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"bpp: error: {err}", file=sys.stderr)
         return 2
-    finally:
-        # Everything is closed by now. The interpreter's last garbage collection
-        # walks the ~300k objects torch's imports make, seconds on a busy machine,
-        # which is too slow for a service told to stop; frozen objects are skipped.
-        gc.freeze()
+
 
 
 if __name__ == "__main__":

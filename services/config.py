@@ -164,6 +164,9 @@ class LearnerConfig(BaseModel):
     metrics_every_s: float = Field(
         2.0, gt=0, description="Publish metrics every this many seconds (learner and actors)."
     )
+    acks_every_s: float = Field(
+        0.05, gt=0, description="Publish the last batch taken from each actor this often."
+    )
     evaluate: bool = Field(
         True,
         description="Evaluate in the learner every eval_every env steps (off when an eval "
@@ -191,6 +194,14 @@ class ActorConfig(BaseModel):
     threads: int = Field(1, ge=1, description="torch threads of an actor process.")
     eval_interval_s: float = Field(
         10.0, ge=0, description="An eval actor evaluates newer weights at most this often."
+    )
+    max_unconsumed: int | None = Field(
+        None,
+        ge=1,
+        description="Flow control: wait while more than this many of the actor's batches "
+        "are not yet taken by a learner that acknowledged within the last 2 s (an absent "
+        "learner is never waited for). None: never wait; what the learner cannot take is "
+        "dropped and counted.",
     )
     max_restarts: int = Field(
         100, ge=0, description="bpp launch: restarts of a failed actor before it gives up."

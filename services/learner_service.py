@@ -248,6 +248,8 @@ class LearnerService:
         self.wall_s = 0.0  # wall time of earlier incarnations
         self.actors_alive: set[str] = set()
         self.actors_seen: set[str] = set()
+        self.taken_seq: dict[str, int] = {}  # the last batch taken from each actor
+        self._last_acks = -math.inf
         self._lags: deque[int] = deque(maxlen=RECENT_BATCHES)  # policy-version lag of batches
         self._evals: deque[EpisodeReport] = deque(maxlen=64)
         self._eval_group: EnvGroup | None = None
@@ -420,11 +422,12 @@ class LearnerService:
             self.learner.ingest(batch)
             taken += batch.size
             self.actors_seen.add(batch.actor_id)
+            self.taken_seq[batch.actor_id] = batch.seq
             if batch.policy_version >= 0 and batch.incarnation == self.incarnation:
                 self._lags.append(version - batch.policy_version)
         return taken
 
-    def train_due(self, max_updates: int = 64) -> int:
+    def train_due(self, max_updates: int = 16) -> int:
         """Train what the schedule allows, at most ``max_updates`` SAC steps; returns updates."""
         algo = self.learner.algo
         before = algo.n_updates
@@ -518,6 +521,9 @@ class LearnerService:
         self._log_remote_evals()
         if cfg.learner.evaluate and _crossed(before, now, cfg.eval_every):
             self.evaluate()
+        if time.monotonic() - self._last_acks >= cfg.learner.acks_every_s:
+            self._last_acks = time.monotonic()
+            self.publish_acks()
         if time.monotonic() - self._last_metrics >= cfg.learner.metrics_every_s:
             self._last_metrics = time.monotonic()
             self.publish_metrics()
@@ -528,6 +534,17 @@ class LearnerService:
         """Append a ``train`` record of :meth:`metrics` to ``metrics.jsonl``."""
         self._logged = (self.steps, self.learner.algo.n_updates)
         self.log({"kind": "train", "step": self.steps, **self.metrics(), "wall_s": self.elapsed()})
+
+    def publish_acks(self) -> None:
+        """The last batch taken from each actor, for actors that pace themselves
+        (``actor.max_unconsumed``)."""
+        if not self.taken_seq:
+            return
+        values = {actor: float(seq) for actor, seq in self.taken_seq.items()}
+        report = MetricsReport(
+            source="learner", step=self.steps, wall_time=time.time(), values=values
+        )
+        self.transport.put("acks", "learner", encode_metrics(report, self.config.run_id))
 
     def publish_metrics(self) -> None:
         report = MetricsReport(

@@ -171,3 +171,34 @@ def test_ppo_actor_sends_lag_plus_one_segments_per_version(tmp_path, lag):
     learner.step()  # a rollout (one segment of 4 x 2) is full: train, publish version 1
     assert learner.learner.version == 1
     assert isinstance(actor.step(), TransitionBatch) and actor.version == (0, 1)
+
+
+def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
+    import threading
+    import time
+
+    cfg = config(tmp_path, actor={"steps_per_batch": 2, "max_unconsumed": 1})
+    _, actor, learner = pair(cfg)
+    stop = threading.Event()
+    for _ in range(3):
+        actor.step()  # seq 0..2 queued; no acknowledgement has come yet
+    start = time.monotonic()
+    actor.wait_for_learner(stop)
+    assert time.monotonic() - start < 0.1  # no learner has spoken: never wait for it
+    learner.publish_acks()  # nothing taken yet: nothing to acknowledge
+    assert actor.acked == -1
+    learner.drain()
+    learner.publish_acks()
+    assert actor.acked == 2
+    for _ in range(3):
+        actor.step()  # seq 3..5, not taken: 3 ahead of a live learner, window 1
+    start = time.monotonic()
+    actor.wait_for_learner(stop, ack_timeout_s=0.3)
+    waited = time.monotonic() - start
+    assert 0.2 < waited < 2.0  # until the learner's last word is too old
+    learner.drain()
+    learner.publish_acks()
+    start = time.monotonic()
+    actor.wait_for_learner(stop)
+    assert time.monotonic() - start < 0.1 and actor.acked == 5
+    assert actor.metrics()["paced_s"] >= 0.2
