@@ -173,7 +173,7 @@ class LearnerConfig(BaseModel):
         "actor does it: bpp launch --eval-actor). The final evaluation always runs.",
     )
     max_backlog: int = Field(
-        1_000,
+        64,
         ge=1,
         description="SAC: gradient steps the learner may owe before it stops taking data (the "
         "ingest queue then drops its oldest batches, counted); bounds any catch-up.",
