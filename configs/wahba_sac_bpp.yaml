@@ -43,7 +43,7 @@ sac:
 total_steps: 15000
 eval_every: 2500
 # An interrupted `make run` continues from here with `make resume`.
-checkpoint_every: 1000
+checkpoint_every: 2500
 eval_episodes: 500
 log_every: 1000
 threads: 1
