@@ -1,6 +1,6 @@
 """Accuracy and speed of the exact Bingham log-normaliser, beside the paper's MLP.
 
-Accuracy: |error in log N| against a 30-digit mpmath evaluation of DESIGN.md's
+Accuracy: |error in log N| against a 30-digit mpmath evaluation of docs/design.md's
 1-D identity (tests/reference.py), over z drawn from [-1000, 0]^3 (half
 log-uniform in |z_i| from 1e-4, half uniform), plus ties and extremes. The
 reference itself is first checked against two independent methods: scipy

@@ -1,6 +1,6 @@
 """Unit-quaternion utilities.
 
-Convention (DESIGN.md): quaternions are ``(w, x, y, z)``, scalar first, as in
+Convention (docs/design.md): quaternions are ``(w, x, y, z)``, scalar first, as in
 SAPIEN and ManiSkill. ``q`` and ``-q`` are the same rotation; where a sign must
 be chosen, :func:`canonicalize` picks ``w >= 0``. All functions take tensors of
 shape ``(..., 4)`` (or ``(..., 3)`` / ``(..., 3, 3)`` where noted) and

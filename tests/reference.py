@@ -4,7 +4,7 @@
   E_uniform[exp(sum_i z_i x_i^2)]`` using the uniform moments
   ``E[x1^{2i} x2^{2j} x3^{2k}] = (1/2)_i (1/2)_j (1/2)_k / (2)_{i+j+k}``.
   Different mathematics from the library's integral; exact for small ``|z|``.
-* :func:`log_normalizer_mpmath`: DESIGN.md's 1-D integral in 30-digit
+* :func:`log_normalizer_mpmath`: docs/design.md's 1-D integral in 30-digit
   arithmetic with mpmath's own adaptive quadrature, split at the boundary
   layers. Different numerics from the library's quadrature.
 * :func:`log_normalizer_tplquad`: scipy's ``tplquad`` over hyperspherical

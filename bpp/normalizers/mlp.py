@@ -18,7 +18,7 @@ normalising constant ``N(Z)`` and one for the sampler's envelope constant
   ``log_prob`` and the entropy use. The output is
   ``log N = mean + std * net(x)`` with the training set's ``mean, std``.
 * ``b`` through ``b = 4 sigmoid(net(x))``, which keeps ``0 < b < 4``. Every such
-  ``b`` gives a valid envelope (DESIGN.md), so an inexact ``b`` costs only
+  ``b`` gives a valid envelope (docs/design.md), so an inexact ``b`` costs only
   acceptance rate, never correctness.
 
 **Inputs.** ``z`` sorted ascending (``N`` is symmetric in its arguments, so
@@ -37,7 +37,7 @@ table is stored in the weights file's metadata).** ``z`` uniform on
 log-uniform set (``|z_i|`` in ``[1e-3, 500]``) median 0.030, p99 0.19, max 0.38;
 ``log N(0)`` is off by 0.040. The learned ``b`` keeps the sampler's acceptance
 rate at >= 0.92 (uniform set) and >= 0.86 (log-uniform set) of the optimal
-``b``'s, median 1.00. For comparison DESIGN.md measured the paper's own net
+``b``'s, median 1.00. For comparison docs/design.md measured the paper's own net
 (predicting ``N``) at median 0.12, max 1.1.
 
 Gradients of ``log N`` come from autograd through the net, so they are the

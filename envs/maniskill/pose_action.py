@@ -138,7 +138,7 @@ def unit_quaternion(q: Any) -> tuple[float, float, float, float]:
     """``q / |q|`` with the sign fixed, so that ``q`` and ``-q`` give the same tuple.
 
     The first non-zero component among ``(w, x, y, z)`` is made positive, which
-    is ``w >= 0`` (DESIGN.md) except on the measure-zero set ``w == 0``.
+    is ``w >= 0`` (docs/design.md) except on the measure-zero set ``w == 0``.
     """
     w, x, y, z = (float(v) for v in q)  # numpy, list or tuple of 4
     norm = math.sqrt(w * w + x * x + y * y + z * z)
