@@ -537,9 +537,8 @@ class LearnerService:
 
     def publish_acks(self) -> None:
         """The last batch taken from each actor, for actors that pace themselves
-        (``actor.max_unconsumed``)."""
-        if not self.taken_seq:
-            return
+        (``actor.max_unconsumed``); sent from the start, so that actors know a live
+        learner is there before it took anything from them."""
         values = {actor: float(seq) for actor, seq in self.taken_seq.items()}
         report = MetricsReport(
             source="learner", step=self.steps, wall_time=time.time(), values=values

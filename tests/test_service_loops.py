@@ -185,8 +185,11 @@ def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
     start = time.monotonic()
     actor.wait_for_learner(stop)
     assert time.monotonic() - start < 0.1  # no learner has spoken: never wait for it
-    learner.publish_acks()  # nothing taken yet: nothing to acknowledge
+    learner.publish_acks()  # a live learner that took nothing yet: now the actor waits
     assert actor.acked == -1
+    start = time.monotonic()
+    actor.wait_for_learner(stop, ack_timeout_s=0.3)
+    assert 0.2 < time.monotonic() - start < 2.0
     learner.drain()
     learner.publish_acks()
     assert actor.acked == 2
@@ -201,4 +204,4 @@ def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
     start = time.monotonic()
     actor.wait_for_learner(stop)
     assert time.monotonic() - start < 0.1 and actor.acked == 5
-    assert actor.metrics()["paced_s"] >= 0.2
+    assert actor.metrics()["paced_s"] >= 0.4
