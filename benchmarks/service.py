@@ -473,8 +473,8 @@ def timed_learner(config_path: str, overrides: list[str], seconds: float, result
 def timed_actor(config_path: str, overrides: list[str], warmup: float, result: str) -> None:
     """Worker: an :class:`ActorService` over Zenoh, stepping in windows its parent asks for.
 
-    Its loop is ``ActorService.run``'s for a training actor (``step``, then
-    ``publish_metrics``), paused between windows. It prints ``ready`` once it
+    Its loop is ``ActorService.run``'s for a training actor (``wait_for_learner``,
+    ``step``, ``publish_metrics``), paused between windows. It prints ``ready`` once it
     acts with trained weights (version > 0) and ``warmup`` seconds more have
     passed; then each stdin line ``run S`` steps for ``S`` seconds and prints
     ``{"rate": env steps/s, "window": [t0, t1]}``; ``quit`` ends it. Notes, per
@@ -524,6 +524,7 @@ def timed_actor(config_path: str, overrides: list[str], warmup: float, result: s
                 go.wait(0.05)
                 continue
             idle.clear()
+            service.wait_for_learner(stop)
             if service.step() is None:
                 stop.wait(0.002)
             service.publish_metrics(config.learner.metrics_every_s)

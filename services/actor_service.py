@@ -10,9 +10,9 @@ Before its first batch the actor asks the learner for its latest weights
 (``bpp/<run>/weights/latest``), retrying with a back-off and logging
 "waiting for the learner at <endpoint>" every few seconds. After that it
 never blocks on the learner, with one exception that is the definition of
-synchronous PPO (``ppo.max_policy_lag = 0``): once it has sent a rollout
-segment for version ``v`` it waits for a newer version before collecting
-again, since the learner would drop more data of version ``v``.
+PPO: once it has sent ``ppo.max_policy_lag + 1`` rollout segments with
+version ``v`` (one, for synchronous PPO) it waits for a newer version
+before collecting again, since the learner could not use more data of ``v``.
 
 **Warm-up.** SAC acts uniformly at random until the learner's first update
 (weights version 0 means "not trained yet"), so ``sac.learning_starts``
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from typing import Any
@@ -46,6 +47,7 @@ from services.transport import Outbox, Transport
 from services.wire import (
     Limits,
     WireError,
+    decode_metrics,
     decode_weights,
     encode_episodes,
     encode_metrics,
@@ -108,7 +110,8 @@ class ActorService:
             steps_per_batch = config.ppo.n_steps if ppo else config.actor.steps_per_batch
         self.steps_per_batch = steps_per_batch
         self.seq = 0
-        self.sent_version: tuple[int, int] | None = None  # PPO sync: last segment's version
+        # PPO: how many segments went out with the weights in use.
+        self.sent: tuple[tuple[int, int], int] = ((-1, -1), 0)
         self.weights_rejected: dict[str, int] = {}
         self.weights_loaded = 0
         self.eval_version: tuple[int, int] | None = None
@@ -116,7 +119,12 @@ class ActorService:
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._last_metrics = 0.0
+        self.acked = -1  # our last batch the learner has taken
+        self._acked_at = -math.inf
+        self.paced_s = 0.0  # time spent waiting for the learner (actor.max_unconsumed)
         transport.subscribe_weights(self._on_weights)
+        if config.actor.max_unconsumed is not None:
+            transport.subscribe("acks", self._on_acks)
         transport.declare_alive("actor", self.name)
 
     # ---- weights ------------------------------------------------------------------
@@ -134,13 +142,49 @@ class ActorService:
             if self._latest is None or _stamp(weights) > _stamp(self._latest):
                 self._latest = weights
 
+    def _on_acks(self, source: str, payload: bytes) -> None:
+        try:
+            report = decode_metrics(payload, self.config.run_id, self.limits, source=source)
+        except WireError as err:
+            _log.warning("%s: rejected acknowledgements: %s", self.name, err)
+            return
+        seq = report.values.get(self.name)
+        with self._lock:
+            self._acked_at = time.monotonic()
+            if seq is not None:
+                self.acked = int(seq)
+
+    def wait_for_learner(self, stop: Any, ack_timeout_s: float = 2.0) -> None:
+        """Flow control: while more than ``actor.max_unconsumed`` of our batches are
+        waiting in a learner that acknowledged recently, wait; never for an absent one."""
+        window = self.config.actor.max_unconsumed
+        if window is None:
+            return
+        start = time.monotonic()
+        while not stop.is_set():
+            with self._lock:
+                ahead = self.seq - 1 - self.acked
+                live = time.monotonic() - self._acked_at < ack_timeout_s
+            if ahead <= window or not live:
+                break
+            stop.wait(0.002)
+        self.paced_s += time.monotonic() - start
+
     def _apply_newest(self) -> bool:
         with self._lock:
             latest, self._latest = self._latest, None
-        if latest is not None and self.actor.load_weights(latest):
-            self.weights_loaded += 1
-            return True
-        return False
+        if latest is None:
+            return False
+        incarnation = self.actor.incarnation
+        if not self.actor.load_weights(latest):
+            return False
+        self.weights_loaded += 1
+        if 0 <= incarnation < latest.incarnation:
+            _log.info(
+                "%s: following the restarted learner (incarnation %d, version %d)",
+                self.name, latest.incarnation, latest.version,
+            )  # fmt: skip
+        return True
 
     def wait_for_weights(self, stop: threading.Event, poll_s: float = 0.5) -> bool:
         """Ask for the learner's latest weights until some arrive (True) or ``stop`` (False)."""
@@ -179,11 +223,17 @@ class ActorService:
             self.transport.put(channel, self.name, payload)
 
     def must_wait(self) -> bool:
-        """Synchronous PPO: a segment of the current version is out; wait for newer weights."""
+        """PPO: ``max_policy_lag + 1`` segments went out with these weights; wait for newer.
+
+        Synchronous PPO (lag 0) sends one segment per version; with lag ``k``
+        an actor collects ``k`` more while the learner trains, which is as far
+        ahead as the learner can still use.
+        """
+        version, count = self.sent
         return (
             self.config.algo == "ppo"
-            and self.config.ppo.max_policy_lag == 0
-            and self.sent_version == self.version
+            and version == self.version
+            and count > self.config.ppo.max_policy_lag
         )
 
     def step(self) -> TransitionBatch | None:
@@ -201,7 +251,8 @@ class ActorService:
         self._send("transitions", encode_transitions(batch, self.config.run_id))
         if batch.episode_return.size:
             self._send("episodes", encode_episodes(self._episode_report(batch), self.config.run_id))
-        self.sent_version = self.version
+        version, count = self.sent
+        self.sent = (self.version, count + 1 if version == self.version else 1)
         return batch
 
     def _episode_report(self, batch: TransitionBatch) -> EpisodeReport:
@@ -253,6 +304,7 @@ class ActorService:
             "incarnation": float(self.actor.incarnation),
             "batches_sent": float(self.seq),
             "weights_loaded": float(self.weights_loaded),
+            "paced_s": self.paced_s,
         }
         if self.outbox is not None:
             out["dropped/outbox"] = float(self.outbox.dropped)
@@ -289,8 +341,10 @@ class ActorService:
                     last_eval = now
                 else:
                     stop.wait(0.05)
-            elif self.step() is None:
-                stop.wait(0.002)  # synchronous PPO: newer weights are on their way
+            else:
+                self.wait_for_learner(stop)
+                if self.step() is None:
+                    stop.wait(0.002)  # PPO: newer weights are on their way
             self.publish_metrics(metrics_every)
 
     def close(self) -> None:

@@ -59,7 +59,8 @@ import yaml
 
 from envs import WahbaBatch, make_from_config
 from envs.factory import WAHBA
-from services.actor import EnvGroup, Episodes, evaluate, summarize
+from envs.spaces import spaces_from_config
+from services.actor import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from services.config import ConfigError, RunConfig
 from services.learner import Learner
@@ -102,6 +103,8 @@ RESUMABLE_CHANGES = frozenset(
         "actor",
     }
 )
+#: Batches whose policy-version lag the lag metrics summarise.
+RECENT_BATCHES = 1_000
 #: Actor index whose episode seeds the evaluation episodes use (no training actor has it).
 EVAL_ACTOR_INDEX = 1_000_000
 
@@ -127,17 +130,10 @@ def build_eval_group(config: RunConfig) -> EnvGroup:
 
 
 def env_spaces(config: RunConfig) -> tuple[tuple[int, ...], gym.spaces.Box]:
-    """``(obs_shape, action_space)`` of one env as actors send it (Wahba: ``(N, 6)`` points).
-
-    Builds one env and closes it again; for Wahba that costs nothing, for a
-    ManiSkill task it loads the scene once.
-    """
-    built = make_from_config(config.env.model_copy(update={"num_envs": 1}))
-    group = EnvGroup(built if isinstance(built, WahbaBatch) else [built], config.seed)
-    try:
-        return tuple(group.obs_shape), group.single_action_space
-    finally:
-        group.close()
+    """``(obs_shape, action_space)`` of one env as actors send it (Wahba: ``(N, 6)`` points),
+    from the config alone: the learner builds no env (no SAPIEN scene)."""
+    obs_space, action_space = spaces_from_config(config.env)
+    return sent_obs_shape(obs_space.shape, config.env.name == WAHBA), action_space
 
 
 def quaternion_slot(config: RunConfig) -> tuple[int, int] | None:
@@ -252,10 +248,13 @@ class LearnerService:
         self.wall_s = 0.0  # wall time of earlier incarnations
         self.actors_alive: set[str] = set()
         self.actors_seen: set[str] = set()
-        self._lags: list[int] = []
+        self.taken_seq: dict[str, int] = {}  # the last batch taken from each actor
+        self._last_acks = -math.inf
+        self._lags: deque[int] = deque(maxlen=RECENT_BATCHES)  # policy-version lag of batches
         self._evals: deque[EpisodeReport] = deque(maxlen=64)
         self._eval_group: EnvGroup | None = None
         self._published: tuple[int, int] | None = None
+        self._logged: tuple[int, int] | None = None  # (steps, updates) of the last train record
         self._start = time.monotonic()
         self._start_steps = 0
         self._start_updates = 0
@@ -385,8 +384,9 @@ class LearnerService:
     # ---- the loop -----------------------------------------------------------------
     @property
     def steps(self) -> int:
-        """Env steps consumed: transitions received (valid ones, stale PPO data included)."""
-        return self.learner.transitions_received
+        """Env steps consumed: transitions kept for training (PPO's stale and overflow
+        samples, received but dropped, do not count; ``transitions_received`` has all)."""
+        return self.learner.algo.num_timesteps
 
     @property
     def done(self) -> bool:
@@ -422,11 +422,12 @@ class LearnerService:
             self.learner.ingest(batch)
             taken += batch.size
             self.actors_seen.add(batch.actor_id)
+            self.taken_seq[batch.actor_id] = batch.seq
             if batch.policy_version >= 0 and batch.incarnation == self.incarnation:
                 self._lags.append(version - batch.policy_version)
         return taken
 
-    def train_due(self, max_updates: int = 64) -> int:
+    def train_due(self, max_updates: int = 16) -> int:
         """Train what the schedule allows, at most ``max_updates`` SAC steps; returns updates."""
         algo = self.learner.algo
         before = algo.n_updates
@@ -516,15 +517,33 @@ class LearnerService:
         cfg = self.config
         now = self.steps
         if _crossed(before, now, cfg.log_every):
-            self.log({"kind": "train", "step": now, **self.metrics(), "wall_s": self.elapsed()})
+            self.log_train()
         self._log_remote_evals()
         if cfg.learner.evaluate and _crossed(before, now, cfg.eval_every):
             self.evaluate()
+        if time.monotonic() - self._last_acks >= cfg.learner.acks_every_s:
+            self._last_acks = time.monotonic()
+            self.publish_acks()
         if time.monotonic() - self._last_metrics >= cfg.learner.metrics_every_s:
             self._last_metrics = time.monotonic()
             self.publish_metrics()
         if _crossed(before, now, cfg.checkpoint_every) and not self.done:
             self.checkpoint(extra() if extra is not None else None)
+
+    def log_train(self) -> None:
+        """Append a ``train`` record of :meth:`metrics` to ``metrics.jsonl``."""
+        self._logged = (self.steps, self.learner.algo.n_updates)
+        self.log({"kind": "train", "step": self.steps, **self.metrics(), "wall_s": self.elapsed()})
+
+    def publish_acks(self) -> None:
+        """The last batch taken from each actor, for actors that pace themselves
+        (``actor.max_unconsumed``); sent from the start, so that actors know a live
+        learner is there before it took anything from them."""
+        values = {actor: float(seq) for actor, seq in self.taken_seq.items()}
+        report = MetricsReport(
+            source="learner", step=self.steps, wall_time=time.time(), values=values
+        )
+        self.transport.put("acks", "learner", encode_metrics(report, self.config.run_id))
 
     def publish_metrics(self) -> None:
         report = MetricsReport(
@@ -533,15 +552,17 @@ class LearnerService:
         self.transport.put("metrics", "learner", encode_metrics(report, self.config.run_id))
 
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """Final evaluation (unless the last one is current), checkpoint and weights."""
+        """Final train record and evaluation (unless current), checkpoint and weights."""
         self._log_remote_evals()
+        if self._logged != (self.steps, self.learner.algo.n_updates):
+            self.log_train()
         last_eval_step = None
         if self.metrics_path.exists():
             for line in self.metrics_path.read_text().splitlines():
                 record = json.loads(line)
                 if record["kind"] == "eval":
                     last_eval_step = record["step"]
-        if self.config.learner.evaluate and last_eval_step != self.steps:
+        if last_eval_step != self.steps:
             self.evaluate()
         self.checkpoint(extra)
         self._published = None

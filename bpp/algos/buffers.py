@@ -26,12 +26,30 @@ from torch import Tensor
 TRANSITION_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
 
+def _as_array(x: Any, name: str) -> np.ndarray | Tensor:
+    """``x`` as a numpy array (a tensor stays a float32 tensor); ValueError if non-finite."""
+    if isinstance(x, Tensor):
+        return as_float_tensor(x, name)
+    a = np.asarray(x)
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"transition field {name!r} must be numeric, got dtype {a.dtype}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"transition field {name!r} contains NaN or inf")
+    return a
+
+
 def as_float_tensor(x: Any, name: str) -> Tensor:
     """``x`` (numpy, torch, list, bools) as a float32 tensor; ValueError if non-finite.
 
-    A torch tensor keeps its device; anything else lands on the CPU.
+    A torch tensor keeps its device; anything else lands on the CPU. A
+    read-only array (a zero-copy view of a received message) is copied, since
+    torch cannot view read-only memory; a writable one is viewed.
     """
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x)
+    if isinstance(x, Tensor):
+        t = x
+    else:
+        a = np.asarray(x)
+        t = torch.as_tensor(a) if a.flags.writeable else torch.tensor(a)
     t = t.to(torch.float32)
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"transition field {name!r} contains NaN or inf")
@@ -99,6 +117,23 @@ class ReplayBuffer:
         self._reward = o + a
         self._next_obs = slice(o + a + 1, 2 * o + a + 1)
         self._terminated = 2 * o + a + 1
+        # Where add() writes each field, and the shape of one row of it.
+        self._columns = {
+            "obs": self._obs,
+            "action": self._action,
+            "reward": slice(o + a, o + a + 1),
+            "next_obs": self._next_obs,
+            "terminated": slice(2 * o + a + 1, 2 * o + a + 2),
+        }
+        self._shapes = {
+            "obs": self.obs_shape,
+            "action": (a,),
+            "reward": (),
+            "next_obs": self.obs_shape,
+            "terminated": (),
+        }
+        # A numpy view of CPU storage: numpy inputs are written without a torch round trip.
+        self._host = self.storage.numpy() if self.device.type == "cpu" else None
         self.pos = 0  # next row to write
         self.size = 0  # rows filled
         self.generator = torch.Generator().manual_seed(seed)
@@ -119,41 +154,31 @@ class ReplayBuffer:
         larger than the capacity keeps its last ``capacity`` rows.
         """
         require_keys(batch, ("obs", "action", "reward", "next_obs", "terminated"))
-        obs = as_float_tensor(batch["obs"], "obs")
-        n = obs.shape[0] if obs.dim() > 0 else 0
-        fields = {
-            "obs": (obs, (n, *self.obs_shape)),
-            "action": (as_float_tensor(batch["action"], "action"), (n, self.action_dim)),
-            "reward": (as_float_tensor(batch["reward"], "reward"), (n,)),
-            "next_obs": (as_float_tensor(batch["next_obs"], "next_obs"), (n, *self.obs_shape)),
-            "terminated": (as_float_tensor(batch["terminated"], "terminated"), (n,)),
-        }
-        for name, (t, shape) in fields.items():
-            if tuple(t.shape) != shape:
-                raise ValueError(f"field {name!r} has shape {tuple(t.shape)}, expected {shape}")
-        rows = torch.cat(
-            [
-                obs.reshape(n, -1),
-                fields["action"][0],
-                fields["reward"][0].unsqueeze(1),
-                fields["next_obs"][0].reshape(n, -1),
-                fields["terminated"][0].unsqueeze(1),
-            ],
-            dim=1,
-        )
-        if n > self.capacity:
-            rows = rows[-self.capacity :]
-        self._write(rows.to(self.device))
-        return n
-
-    def _write(self, rows: Tensor) -> None:
-        m = rows.shape[0]
+        fields = {name: _as_array(batch[name], name) for name in self._columns}
+        n = fields["obs"].shape[0] if fields["obs"].ndim > 0 else 0
+        for name, a in fields.items():
+            shape = (n, *self._shapes[name])
+            if tuple(a.shape) != shape:
+                raise ValueError(f"field {name!r} has shape {tuple(a.shape)}, expected {shape}")
+        start = max(n - self.capacity, 0)  # more rows than the capacity: keep the last ones
+        m = n - start
         first = min(m, self.capacity - self.pos)
-        self.storage[self.pos : self.pos + first] = rows[:first]
-        if m > first:
-            self.storage[: m - first] = rows[first:]
+        # Each field goes straight into its columns, wrapping around the end.
+        for name, a in fields.items():
+            cols = self._columns[name]
+            rows = a[start:].reshape(m, -1)
+            self._put(slice(self.pos, self.pos + first), cols, rows[:first])
+            if m > first:
+                self._put(slice(0, m - first), cols, rows[first:])
         self.pos = (self.pos + m) % self.capacity
         self.size = min(self.size + m, self.capacity)
+        return n
+
+    def _put(self, rows: slice, cols: slice, values: np.ndarray | Tensor) -> None:
+        if isinstance(values, Tensor) or self._host is None:
+            self.storage[rows, cols] = torch.as_tensor(values, device=self.device)
+        else:
+            self._host[rows, cols] = values  # numpy casts bools and float64 to float32
 
     def sample(self, batch_size: int) -> dict[str, Tensor]:
         """``batch_size`` transitions drawn uniformly with replacement (as SB3).
@@ -208,6 +233,7 @@ def compute_gae(
     truncated: Tensor,
     gamma: float,
     gae_lambda: float,
+    rho: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Generalised advantage estimation over a time-major segment.
 
@@ -222,6 +248,13 @@ def compute_gae(
     equals SB3's GAE with its timeout bootstrap (it adds ``gamma V(s'_t)`` to
     the reward of truncated steps). Returns ``(advantages, returns)`` with
     ``returns = advantages + values`` (SB3's TD(lambda) target).
+
+    ``rho`` ``(T, E)``, for data of an older policy ``mu``, holds the truncated
+    importance weights ``min(1, pi(a_t|s_t) / mu(a_t|s_t))``. They weight each
+    TD error and cut the traces, as V-trace does with ``rho_bar = c_bar = 1``:
+    ``delta_t <- rho_t delta_t`` and ``A_t = delta_t + gamma lambda rho_t
+    (1 - d_t) A_{t+1}``, so ``returns`` are V-trace's targets ``v_t`` and
+    ``A_t = v_t - V(s_t)``. With ``rho = 1`` (on-policy data) this is GAE.
     """
     shapes = {t.shape for t in (rewards, values, next_values, terminated, truncated)}
     if len(shapes) != 1 or rewards.dim() != 2:
@@ -229,10 +262,16 @@ def compute_gae(
     not_terminated = 1.0 - terminated
     not_done = 1.0 - torch.maximum(terminated, truncated)
     deltas = rewards + gamma * not_terminated * next_values - values
+    trace = gamma * gae_lambda * not_done
+    if rho is not None:
+        if rho.shape != rewards.shape:
+            raise ValueError(f"rho must be (T, E) like the rewards, got {tuple(rho.shape)}")
+        deltas = rho * deltas
+        trace = trace * rho
     advantages = torch.zeros_like(deltas)
     running = torch.zeros_like(deltas[0])
     for t in range(rewards.shape[0] - 1, -1, -1):
-        running = deltas[t] + gamma * gae_lambda * not_done[t] * running
+        running = deltas[t] + trace[t] * running
         advantages[t] = running
     return advantages, advantages + values
 

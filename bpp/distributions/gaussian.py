@@ -19,7 +19,7 @@ Two distributions, each with a head that maps raw network outputs
   exact and finite for every ``u`` (SB3 instead adds ``1e-6`` inside the log).
   ``log_std`` is clamped to SB3's ``[-20, 2]``.
 
-GPP for rotations (DESIGN.md) is the 4-D case: :class:`GPPRotationHead` (8
+GPP for rotations (docs/design.md) is the 4-D case: :class:`GPPRotationHead` (8
 params) puts a diagonal Gaussian over a raw 4-vector, and the environment
 normalises that vector to a unit quaternion when it applies the action.
 :class:`TanhGPPRotationHead` squashes the 4-vector into ``(-1, 1)^4`` first, for
@@ -358,7 +358,7 @@ class TanhGaussianHead(PolicyHead):
 
 
 class GPPRotationHead(DiagGaussianHead):
-    """GPP (DESIGN.md): 8 raw outputs -> diagonal Gaussian over a raw 4-vector.
+    """GPP (docs/design.md): 8 raw outputs -> diagonal Gaussian over a raw 4-vector.
 
     The action is the raw 4-vector; the environment normalises it to a unit
     quaternion (w, x, y, z). SAC target entropy ``-4``.

@@ -11,13 +11,13 @@ For BPP the quaternion slot holds a unit quaternion drawn from a Bingham
 distribution; for GPP it holds the raw 4-vector that the environment
 normalises (see :mod:`bpp.distributions.gaussian`).
 
-Raw parameter layout, in DESIGN.md's order (rotation, translation, gripper)::
+Raw parameter layout, in docs/design.md's order (rotation, translation, gripper)::
 
     BPP pose: params[0:19] Bingham 19-vector | [19:25] translation mean, log_std | [25:27] gripper
     GPP pose: params[0:8]  Gaussian 4-vector | [8:14]  translation mean, log_std | [14:16] gripper
 
-**Parameter counts.** BPP pose has 19 + 6 + 2 = 27 outputs, as DESIGN.md says.
-DESIGN.md also says the GPP pose policy has 14, but 14 = 8 + 6 is the GPP
+**Parameter counts.** BPP pose has 19 + 6 + 2 = 27 outputs, as docs/design.md says.
+docs/design.md also says the GPP pose policy has 14, but 14 = 8 + 6 is the GPP
 pose *without* a gripper: with the same Gaussian gripper (2) as BPP it has
 8 + 6 + 2 = 16. We use 16 by default, because the two pose heads must differ
 only in the rotation part for the ablation to be fair. ``gripper=False`` gives
@@ -72,7 +72,7 @@ __all__ = [
     "bingham_target_entropy",
 ]
 
-#: Action slices of a pose action (DESIGN.md's layout, shared with the envs).
+#: Action slices of a pose action (docs/design.md's layout, shared with the envs).
 TRANSLATION = slice(0, 3)
 QUATERNION = slice(3, 7)
 GRIPPER = slice(7, 8)
@@ -149,7 +149,7 @@ class BinghamRotationHead(PolicyHead):
     """BPP for rotations: the paper's 19-vector -> :class:`BinghamRotation`.
 
     Args:
-        z_max: cap on the dispersions' magnitude (DESIGN.md; the paper's 500).
+        z_max: cap on the dispersions' magnitude (docs/design.md; the paper's 500).
         normalizer: ``"exact"`` (default) or ``"mlp"`` (the paper's learned
             approximation, for ablations).
         rsample_grad: ``"unbiased"`` (default) or ``"pathwise"``; see

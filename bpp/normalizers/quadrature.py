@@ -1,6 +1,6 @@
 r"""The Bingham normaliser on S^3 by a z-adapted 1-D quadrature (the reference path).
 
-For sorted dispersions ``z1 <= z2 <= z3 <= 0`` (the fourth is 0), DESIGN.md's
+For sorted dispersions ``z1 <= z2 <= z3 <= 0`` (the fourth is 0), docs/design.md's
 identity is
 
 .. math::
