@@ -37,7 +37,8 @@
   > 0), the time until the actor had decoded, and had acted with, that
   version or a newer one (it skips superseded versions). The learner
   publishes after every update here (``train_due(max_updates=1)``; by
-  default once per pass of at most 64 updates). Target: p99 < 50 ms.
+  default once per pass of the loop, of ``train_due``'s ``max_updates``).
+  Target: p99 < 50 ms.
 - **End to end** (``e2e``): ``bpp train`` and ``bpp launch --actors 1`` on
   ``configs/wahba_sac_bpp.yaml``, interleaved per seed, then
   ``bpp launch --actors 2``: final evaluation (last ``eval`` record of
