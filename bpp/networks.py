@@ -97,7 +97,7 @@ class PointNetConfig(BaseModel):
 
     @classmethod
     def small(cls, features_dim: int = 64) -> PointNetConfig:
-        """A CPU preset, ~35x cheaper than ``full()``: convs 6->16->32->64, head 64->64->out."""
+        """A CPU preset: convs 6->16->32->64, head 64->64->out (costs: benchmarks/README.md)."""
         return cls(conv_widths=(16, 32, 64), head_widths=(64,), features_dim=features_dim)
 
 
