@@ -556,13 +556,15 @@ class LearnerService:
         self._log_remote_evals()
         if self._logged != (self.steps, self.learner.algo.n_updates):
             self.log_train()
-        last_eval_step = None
+        # The final evaluation is of the final policy: the last one may have come at
+        # total_steps but before the updates the learner still owed then.
+        last_eval = None
         if self.metrics_path.exists():
             for line in self.metrics_path.read_text().splitlines():
                 record = json.loads(line)
-                if record["kind"] == "eval":
-                    last_eval_step = record["step"]
-        if last_eval_step != self.steps:
+                if record["kind"] == "eval" and record.get("source") == "learner":
+                    last_eval = (record["step"], record["version"])
+        if last_eval != (self.steps, self.learner.version):
             self.evaluate()
         self.checkpoint(extra)
         self._published = None

@@ -395,3 +395,34 @@ def test_a_learner_on_a_device_keeps_its_state_there_and_learns_like_on_the_cpu(
     resumed = linear_sac(**cfg)
     resumed.load_state_dict(sac.state_dict())
     assert resumed.train(2) == pytest.approx(sac.train(2), rel=1e-5, abs=1e-6)
+
+
+def test_the_actor_loss_applies_the_bingham_score_correction():
+    """Same seed, same batch: the critics' step is the same, the actor's differs only
+    through the score term of the unbiased Bingham gradient."""
+    from bpp.distributions.pose import BinghamRotationHead
+
+    cfg = SACConfig(batch_size=16, learning_starts=0, net=NetworkConfig(hidden=(16,)))
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((16, 4)).astype(np.float32)
+    batch = {
+        "obs": torch.from_numpy(rng.standard_normal((16, 3)).astype(np.float32)),
+        "action": torch.from_numpy(q / np.linalg.norm(q, axis=1, keepdims=True)),
+        "reward": torch.from_numpy(rng.standard_normal(16).astype(np.float32)),
+        "next_obs": torch.from_numpy(rng.standard_normal((16, 3)).astype(np.float32)),
+        "terminated": torch.zeros(16),
+    }
+    learners = {}
+    for grad in ("unbiased", "pathwise"):
+        torch.manual_seed(0)
+        sac = SAC((3,), BinghamRotationHead(rsample_grad=grad), cfg)
+        torch.manual_seed(1)
+        sac.update(batch)
+        learners[grad] = sac
+    a, b = learners["unbiased"], learners["pathwise"]
+    for x, y in zip(a.critic.parameters(), b.critic.parameters(), strict=True):
+        assert torch.equal(x, y)
+    assert any(
+        not torch.equal(x, y)
+        for x, y in zip(a.policy.parameters(), b.policy.parameters(), strict=True)
+    )
