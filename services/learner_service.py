@@ -507,8 +507,15 @@ class LearnerService:
         previous pass ended (for the log/eval/checkpoint schedules)."""
         start = self.steps if before is None else before
         self.drain()
-        updates = self.train_due()
-        self.publish_weights()
+        # Up to 16 updates a pass, in chunks of publish_every, each chunk's weights published.
+        updates = 0
+        chunk = self.config.learner.publish_every
+        while updates < 16:
+            done = self.train_due(max_updates=min(chunk, 16 - updates))
+            updates += done
+            self.publish_weights()
+            if done == 0:
+                break
         self.after_step(start, extra)
         return updates
 

@@ -120,6 +120,8 @@ def train(config: RunConfig, resume: bool = False, overwrite: bool = False) -> d
             if learner.last_eval:
                 postfix["eval"] = f"{learner.last_eval['return_mean']:.3f}"
             bar.set_postfix(postfix, refresh=False)
+        while learner.owed_updates():  # the updates still due for the last transitions
+            learner.step(learner.steps, extra=lambda: _actor_state(actor))
         bar.close()
         summary = learner.finish(_actor_state(actor))
     finally:
