@@ -39,7 +39,7 @@ def write_config(path: Path, run_id: str, output_dir: Path, **extra) -> Path:
         "log_every": 200,
         "output_dir": str(output_dir),
         "progress": False,
-        "actor": {"steps_per_batch": 4},
+        "actor": {"steps_per_batch": 4, "max_unconsumed": 2},
         "learner": {"metrics_every_s": 0.5},
         **extra,
     }
@@ -135,7 +135,8 @@ def test_router_learner_and_two_actors_train_together(procs, tmp_path, free_port
     assert last["actors_seen"] == 2, last
     # SB3's schedule: one update per vector step (4 transitions) of an actor.
     assert last["n_updates"] == (1600 - 64) // 4 and last["version"] == last["n_updates"]
-    assert last["rejected_total"] == 0 and last["lost/gaps"] == 0
+    # Paced actors (actor.max_unconsumed): nothing dropped on the way, nothing lost.
+    assert last["rejected_total"] == 0 and last["lost/gaps"] == 0 and last["dropped/queue"] == 0
     # Actors acted with newer weights as they came: the recent batches were made by
     # policies at most a few hundred updates old, not by the first (version 0).
     assert 0 <= last["lag_min"] <= last["lag_mean"] <= last["lag_max"] < last["version"] / 2
