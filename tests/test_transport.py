@@ -123,7 +123,9 @@ def test_zenoh_transports_meet_through_a_router(free_port):
         assert wait_until(lambda: ("actor", "actor0", True) in alive)
         assert actor.fetch_weights(0.5) is None  # no learner has published yet
         learner.publish_weights(b"weights-v0")
-        assert actor.fetch_weights(2.0) == b"weights-v0"
+        # The new queryable's declaration reaches the router asynchronously; a joining
+        # actor retries its query the same way (ActorService.wait_for_weights).
+        assert wait_until(lambda: actor.fetch_weights(0.5) == b"weights-v0", timeout_s=10)
         time.sleep(0.2)  # the weights subscriber's declaration reaches the router
         learner.publish_weights(b"weights-v1")
         actor.put("transitions", "actor0", b"batch")
