@@ -139,7 +139,7 @@ class ActorService:
             _log.warning("%s: rejected weights: %s", self.name, err)
             return
         with self._lock:
-            if self._latest is None or _stamp(weights) > _stamp(self._latest):
+            if self._latest is None or weights.stamp > self._latest.stamp:
                 self._latest = weights
 
     def _on_acks(self, source: str, payload: bytes) -> None:
@@ -351,10 +351,6 @@ class ActorService:
         if self.outbox is not None:
             self.outbox.close(flush_s=1.0)
         self.actor.close()
-
-
-def _stamp(weights: Weights) -> tuple[int, int]:
-    return weights.incarnation, weights.version
 
 
 def _manifest(actor: Actor) -> tuple[Any, ...]:

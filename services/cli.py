@@ -126,10 +126,7 @@ def _run_router(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     run_router(config, args.listen or ["tcp/127.0.0.1:7447"], stop)
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)  # as _serve: closed and flushed; skip the interpreter's slow teardown
+    _exit_now(0)
 
 
 # ---- bpp learner ------------------------------------------------------------------
@@ -144,13 +141,21 @@ def _add_learner(commands: argparse._SubParsersAction) -> None:
     _add_resume_arguments(learner)
 
 
+def _exit_now(status: int) -> None:
+    """End a service process at once: its sessions are closed by now, and the
+    interpreter's teardown of torch's modules takes seconds on a busy machine, too long
+    for a service told to stop."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
 def _serve(role: str, threads: int, config: RunConfig, body: Callable[..., int]) -> int:
     """Run ``body(transport, stop)`` as the service process ``role``: logging, signals and a
     Zenoh session that waits for its router and is closed however ``body`` ends.
 
-    The process then ends at once (``os._exit``) with ``body``'s status: everything is
-    closed and flushed by then, and the interpreter's teardown of torch's modules takes
-    seconds on a busy machine, too long for a service told to stop.
+    The process then ends at once with ``body``'s status (:func:`_exit_now`).
     """
     from services.process import service_process
     from services.transport import ZenohTransport
@@ -167,10 +172,7 @@ def _serve(role: str, threads: int, config: RunConfig, body: Callable[..., int])
         finally:
             transport.close()
             logging.getLogger("services").info("%s: closed", role)
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(status)
+    _exit_now(status)
 
 
 def _run_learner(args: argparse.Namespace) -> int:

@@ -23,7 +23,6 @@ gradient steps, or PPO's rollouts trained on. Version 0 is the initial policy.
 
 from __future__ import annotations
 
-import dataclasses
 from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -156,8 +155,7 @@ class Learner:
         """The policy's weights at the current version (cached until the next update)."""
         cached = self._weights
         if cached is None or (cached.version, cached.incarnation) != (self.version, incarnation):
-            flat = to_flat(self.algo.policy.state_dict(), self.version)
-            self._weights = dataclasses.replace(flat, incarnation=incarnation)
+            self._weights = to_flat(self.algo.policy.state_dict(), self.version, incarnation)
         return self._weights
 
     def metrics(self) -> dict[str, float]:

@@ -117,12 +117,6 @@ class Transport(abc.ABC):
     def close(self) -> None:
         """Undeclare everything and release the connection; idempotent."""
 
-    def __enter__(self) -> Transport:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 # ---- in-process ---------------------------------------------------------------------------
 class InProcessHub:
@@ -426,7 +420,6 @@ class Outbox:
         self.sent = 0
         self.dropped = 0
         self.dropped_by_channel: dict[str, int] = {}
-        self.errors = 0
         self._busy = False
         self._thread = threading.Thread(target=self._run, name="bpp-outbox", daemon=True)
         self._thread.start()
@@ -461,7 +454,6 @@ class Outbox:
                 self.transport.put(*item)
                 self.sent += 1
             except Exception as err:  # a closed or broken session: count it, keep going
-                self.errors += 1
                 self._count_drop(item[0])
                 _log.warning("put on %s failed: %s", item[0], err)
             finally:
