@@ -16,6 +16,7 @@ import argparse
 import logging
 import math
 import os
+import socket
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -28,7 +29,14 @@ __all__ = ["main"]
 
 def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """``--config`` and ``--set``, shared by every command that takes a run config."""
-    parser.add_argument("--config", required=True, help="YAML run config (see configs/)")
+    # A container sets BPP_CONFIG once for every role (compose.yaml, deploy/k8s).
+    default = os.environ.get("BPP_CONFIG") or None
+    parser.add_argument(
+        "--config",
+        default=default,
+        required=default is None,
+        help="YAML run config (see configs/); default $BPP_CONFIG",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -40,7 +48,7 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_resume_arguments(parser: argparse.ArgumentParser) -> None:
+def _add_resume_arguments(parser: argparse.ArgumentParser) -> argparse._MutuallyExclusiveGroup:
     """``--resume | --overwrite``: what to do with a run directory that already holds a run."""
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument(
@@ -49,6 +57,7 @@ def _add_resume_arguments(parser: argparse.ArgumentParser) -> None:
     mode.add_argument(
         "--overwrite", action="store_true", help="delete an existing run of this run_id first"
     )
+    return mode
 
 
 def _load(args: argparse.Namespace) -> RunConfig:
@@ -138,7 +147,12 @@ def _add_learner(commands: argparse._SubParsersAction) -> None:
         "Exits 0 after total_steps env steps, or after a checkpoint on SIGTERM/Ctrl-C.",
     )
     _add_config_arguments(learner)
-    _add_resume_arguments(learner)
+    _add_resume_arguments(learner).add_argument(
+        "--resume-if-exists",
+        action="store_true",
+        help="resume if the run directory holds a checkpoint, else start the run (for a "
+        "container that is restarted: compose.yaml, deploy/k8s)",
+    )
 
 
 def _exit_now(status: int) -> None:
@@ -175,13 +189,32 @@ def _serve(role: str, threads: int, config: RunConfig, body: Callable[..., int])
     _exit_now(status)
 
 
+def _checkpoint_exists(config: RunConfig) -> bool:
+    """``--resume-if-exists``: whether the run directory holds a checkpoint to resume from.
+
+    Without one, a ``metrics.jsonl`` there is the record of an earlier start that ended
+    before its first checkpoint; nothing can continue from it, so it is removed and the
+    run starts over (the rest of the directory, a dashboard's recording say, stays).
+    """
+    from services.checkpoint import latest_checkpoint
+
+    if config.run_dir.is_dir() and latest_checkpoint(config.run_dir) is not None:
+        return True
+    stale = config.run_dir / "metrics.jsonl"
+    if stale.exists():
+        print(f"bpp: no checkpoint in {config.run_dir}; starting the run over", file=sys.stderr)
+        stale.unlink()
+    return False
+
+
 def _run_learner(args: argparse.Namespace) -> int:
     from services.learner_service import LearnerService
 
     config = _load(args)
+    resume = args.resume or (args.resume_if_exists and _checkpoint_exists(config))
 
     def body(transport: Any, stop: threading.Event) -> int:
-        service = LearnerService(config, transport, resume=args.resume, overwrite=args.overwrite)
+        service = LearnerService(config, transport, resume=resume, overwrite=args.overwrite)
         try:
             summary = service.run(stop)
         finally:
@@ -203,26 +236,50 @@ def _add_actor(commands: argparse._SubParsersAction) -> None:
         "transitions to the learner. Waits while no learner answers.",
     )
     _add_config_arguments(actor)
-    actor.add_argument(
-        "--index",
-        type=int,
-        default=None,
-        help="this actor's unique index (default: $BPP_ACTOR_INDEX, else 0)",
-    )
+    _add_index_argument(actor)
     actor.add_argument(
         "--eval", action="store_true", help="evaluate the newest weights instead of training"
     )
 
 
+def _add_index_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--index",
+        default=None,
+        metavar="N|hostname",
+        help="this actor's unique index, or 'hostname' to derive it from $HOSTNAME (one per "
+        "replica: compose --scale, kubectl scale; default: $BPP_ACTOR_INDEX, else 0)",
+    )
+
+
+def index_from_hostname(hostname: str) -> int:
+    """An actor index from a replica's hostname, distinct for distinct replicas.
+
+    The hostname's last ``-``-separated part: decimal digits are the index as written (a
+    StatefulSet's ``bpp-actor-3`` is 3); any other ``[0-9a-z]`` string is read as a
+    base-36 number. That covers Docker's default hostname, the container id's first 12
+    hex digits (compose), and a Deployment's pod name ``bpp-actor-<hash>-<5 chars>``.
+    Base 36 is one-to-one on strings of one length, so replicas get distinct indices
+    exactly when those parts differ, as container ids and live pod names do.
+    """
+    part = hostname.strip().lower().rsplit("-", 1)[-1]
+    if not part or not all(c in "0123456789abcdefghijklmnopqrstuvwxyz" for c in part):
+        raise ConfigError(
+            f"cannot derive an actor index from the hostname {hostname!r}: its last '-' part "
+            "must be letters and digits; pass --index N"
+        )
+    return int(part) if part.isdigit() else int(part, 36)
+
+
 def _actor_index(args: argparse.Namespace) -> int:
-    if args.index is not None:
-        index = args.index
-    else:
-        raw = os.environ.get("BPP_ACTOR_INDEX", "0")
-        try:
-            index = int(raw)
-        except ValueError:
-            raise ConfigError(f"BPP_ACTOR_INDEX must be an integer, got {raw!r}") from None
+    source = "--index" if args.index is not None else "BPP_ACTOR_INDEX"
+    raw = args.index if args.index is not None else os.environ.get("BPP_ACTOR_INDEX", "0")
+    if raw.strip().lower() == "hostname":
+        return index_from_hostname(os.environ.get("HOSTNAME") or socket.gethostname())
+    try:
+        index = int(raw)
+    except ValueError:
+        raise ConfigError(f"{source} must be an integer or 'hostname', got {raw!r}") from None
     if index < 0:
         raise ConfigError(f"the actor index must be >= 0, got {index}")
     return index
@@ -318,6 +375,39 @@ def _run_launch(args: argparse.Namespace) -> int:
     return result.status
 
 
+# ---- bpp health -----------------------------------------------------------------
+def _add_health(commands: argparse._SubParsersAction) -> None:
+    from services.health import ROLES
+
+    health = commands.add_parser(
+        "health",
+        help="check that a service of the run is up (container healthchecks, probes)",
+        description="Exit 0 if the router is reached and, for --role learner, a learner is "
+        "alive and its loop publishes metrics; for --role actor, that actor is alive. "
+        "Exit 1 otherwise. One line on stdout says what was seen.",
+    )
+    _add_config_arguments(health)
+    health.add_argument("--role", choices=ROLES, required=True, help="the service to check")
+    _add_index_argument(health)
+    health.add_argument(
+        "--timeout", type=float, default=10.0, metavar="S", help="bound of each step (10 s)"
+    )
+
+
+def _run_health(args: argparse.Namespace) -> int:
+    from services.actor_service import actor_name
+    from services.health import check_health
+
+    config = _load(args)
+    actor = actor_name(_actor_index(args)) if args.role == "actor" else None
+    try:
+        report = check_health(config, args.role, actor, timeout_s=args.timeout)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    print(f"{'healthy' if report.healthy else 'unhealthy'}: {report.detail}", flush=True)
+    _exit_now(0 if report.healthy else 1)
+
+
 #: name -> (declare arguments, run); the order is the order of ``bpp --help``.
 COMMANDS: dict[
     str,
@@ -328,6 +418,7 @@ COMMANDS: dict[
     "learner": (_add_learner, _run_learner),
     "actor": (_add_actor, _run_actor),
     "launch": (_add_launch, _run_launch),
+    "health": (_add_health, _run_health),
 }
 
 

@@ -240,7 +240,7 @@ def zenoh_config(
     endpoints = listen if listen is not None else config.listen
     if endpoints:
         settings["listen/endpoints"] = endpoints
-    if config.connect and (mode or config.mode) != "router":
+    if config.connect:  # for a router: the routers it peers with
         settings["connect/endpoints"] = config.connect
     for key, value in settings.items():
         conf.insert_json5(key, json.dumps(value))

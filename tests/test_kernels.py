@@ -15,9 +15,10 @@ def test_disabled_by_environment(monkeypatch):
     assert kernels.load.__wrapped__("chebyshev") is False
 
 
-def test_missing_compiler_warns_and_falls_back(monkeypatch):
+def test_missing_compiler_warns_and_falls_back(monkeypatch, tmp_path):
     monkeypatch.delenv("BPP_NATIVE", raising=False)
     monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))  # no prebuilt library there
     with pytest.warns(RuntimeWarning, match=r"no C\+\+ compiler '/nonexistent/c\+\+'.*g\+\+"):
         assert kernels.load.__wrapped__("kent") is False
 
@@ -40,3 +41,53 @@ def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatc
     kernels._clear_stale_lock("bpp_x")
     kernels._clear_stale_lock("bpp_y")
     assert not stale.exists() and fresh.exists()
+
+
+PREBUILT = r"""
+import sys, warnings
+from bpp import kernels
+warnings.simplefilter("ignore")
+print(kernels.load.__wrapped__("kent"))
+"""
+
+
+def test_a_prebuilt_kernel_loads_without_a_compiler_only_if_its_stamp_matches(tmp_path):
+    """As in the runtime image: no compiler, the library and its stamp under
+    TORCH_EXTENSIONS_DIR. A stamp of other sources, flags or torch is never loaded."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torch.utils import cpp_extension
+
+    if not kernels.load("kent"):
+        pytest.skip("no C++ compiler here to build the kernel first")
+    extension = f"bpp_kent{kernels._arch_flags()[0]}"
+    built = Path(cpp_extension._get_build_directory(extension, verbose=False))
+    prebuilt = tmp_path / extension
+    prebuilt.mkdir()
+    for suffix in (".so", ".stamp"):
+        shutil.copy(built / f"{extension}{suffix}", prebuilt / f"{extension}{suffix}")
+    env = {
+        **os.environ,
+        "CXX": "/nonexistent/c++",
+        "TORCH_EXTENSIONS_DIR": str(tmp_path),
+        "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
+    }
+    env.pop("BPP_NATIVE", None)
+
+    def loads() -> str:
+        out = subprocess.run(
+            [sys.executable, "-c", PREBUILT], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    stamp = prebuilt / f"{extension}.stamp"
+    good = stamp.read_text()
+    stamp.write_text(good.replace("torch ", "torch 0.0.0-other-"))
+    assert loads() == "False"
+    stamp.write_text(good)
+    assert loads() == "True"

@@ -15,6 +15,13 @@ C++ compiler and ninja (a dependency of the package). Where it fails,
 :func:`load` warns once and returns False, and callers use their pure-torch
 path, which computes the same quantities (the tests compare the two).
 Setting ``BPP_NATIVE=0`` skips the kernels.
+
+**Prebuilt kernels.** Each build leaves a stamp beside its library: the SHA-256
+of the source, the compiler flags and the torch version. Where no compiler is
+on PATH (a runtime image, deploy/Dockerfile), :func:`load` loads the library
+under ``TORCH_EXTENSIONS_DIR`` whose stamp matches, read-only, and otherwise
+falls back as above; a library built from other sources, flags or torch is
+never loaded.
 """
 
 from __future__ import annotations
@@ -125,28 +132,64 @@ def _clear_stale_lock(extension: str) -> None:
             lock.unlink(missing_ok=True)
 
 
+def _stamp(name: str, cflags: list[str]) -> str:
+    """What a build of ``name`` with ``cflags`` depends on: source, flags, torch."""
+    import hashlib
+
+    import torch
+
+    source = hashlib.sha256((_HERE / f"{name}.cpp").read_bytes()).hexdigest()
+    return f"source sha256 {source}\ncflags {' '.join(cflags)}\ntorch {torch.__version__}\n"
+
+
+def _load_prebuilt(extension: str, stamp: str) -> bool:
+    """Load ``<TORCH_EXTENSIONS_DIR>/<extension>/<extension>.so`` if its stamp is ``stamp``."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if not root:
+        return False
+    library = pathlib.Path(root) / extension / f"{extension}.so"
+    try:
+        if library.with_suffix(".stamp").read_text() != stamp:
+            return False
+    except OSError:
+        return False
+    import torch
+
+    torch.ops.load_library(str(library))
+    return True
+
+
 @functools.cache
 def load(name: str) -> bool:
     """Build (or reuse) and load the kernel ``bpp/kernels/<name>.cpp``; False if unavailable."""
     if os.environ.get("BPP_NATIVE", "1") == "0":
         return False
+    suffix, arch = _arch_flags()
+    extension, cflags = f"bpp_{name}{suffix}", ["-O3", *arch]
     compiler = os.environ.get("CXX", "c++")
     if shutil.which(compiler) is None:
-        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH")
+        try:
+            if _load_prebuilt(extension, _stamp(name, cflags)):
+                _log.debug("loaded the prebuilt C++ kernel %s", name)
+                return True
+        except Exception as err:  # a damaged library: the torch path is still right
+            _warn_unavailable(name, f"prebuilt library failed to load: {err}")
+            return False
+        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH, and no prebuilt library")
         return False
-    suffix, arch = _arch_flags()
     try:
         from torch.utils import cpp_extension
 
-        _clear_stale_lock(f"bpp_{name}{suffix}")
+        _clear_stale_lock(extension)
         with _ninja_on_path():
-            cpp_extension.load(
-                name=f"bpp_{name}{suffix}",
+            library = cpp_extension.load(
+                name=extension,
                 sources=[str(_HERE / f"{name}.cpp")],
-                extra_cflags=["-O3", *arch],
+                extra_cflags=cflags,
                 is_python_module=False,
                 verbose=False,
             )
+        pathlib.Path(library).with_suffix(".stamp").write_text(_stamp(name, cflags))
     except Exception as err:  # any build failure means "use the torch path"
         # The first compiler diagnostic says more than torch's summary line.
         lines = str(err).strip().splitlines() or [""]
