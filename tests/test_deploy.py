@@ -270,14 +270,17 @@ class Compose:
         assert kind == "CMD", f"{name}: healthcheck {check['test']}"
         argv, env, cwd = self.argv(name, command)
         env["HOSTNAME"] = self.hostnames[replica]
-        return subprocess.run(
-            argv,
-            cwd=cwd,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=duration_s(check["timeout"]),
-        )
+        try:
+            return subprocess.run(
+                argv,
+                cwd=cwd,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=duration_s(check["timeout"]),
+            )
+        except subprocess.TimeoutExpired:  # Docker counts it as a failed check
+            return subprocess.CompletedProcess(argv, 124, "", "timed out")
 
     def wait_healthy(self, replica: str, timeout_s: float = 90.0) -> str:
         def healthy() -> str | None:
@@ -713,3 +716,64 @@ def test_dockerfile_stages_user_kernels_and_entrypoint():
     users = [a for i, a in runtime if i == "USER"]
     assert users and users[-1].split(":")[0] not in ("0", "root")
     assert image_entrypoint() == ["bpp"]
+
+
+# ---- two routers, as on two hosts -----------------------------------------------------------
+@pytest.mark.slow
+def test_two_peered_routers_join_one_run(tmp_path):
+    """Host A: a router and the learner; host B: a router that connects to A's, and an actor
+    that only knows B's. The learner trains on the actor's data through both routers."""
+    pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+    a, b = free_port(), free_port()
+    config = tmp_path / "run.yaml"
+    config.write_text(yaml.safe_dump({**TEST_CONFIG, "run_id": "two-hosts"}))
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    env = {k: v for k, v in env.items() if not k.startswith("BPP_")}
+    common = ["--config", str(config), "--set", f"output_dir={tmp_path / 'runs'}"]
+    commands = {
+        "router-a": ["router", "--listen", f"tcp/127.0.0.1:{a}"],
+        "router-b": ["router", "--listen", f"tcp/127.0.0.1:{b}", "--connect", f"tcp/127.0.0.1:{a}"],
+        "learner": ["learner", *common, "--set", f'transport.connect=["tcp/127.0.0.1:{a}"]'],
+        "actor": [
+            "actor",
+            *common,
+            "--index",
+            "7",
+            "--set",
+            f'transport.connect=["tcp/127.0.0.1:{b}"]',
+        ],
+    }
+    procs: dict[str, subprocess.Popen] = {}
+    run_dir = tmp_path / "runs" / "two-hosts"
+    try:
+        for name, command in commands.items():
+            if name == "learner":  # the routers first, as on the hosts
+                for port in (a, b):
+                    wait_for(lambda p=port: not port_free(p), 60, f"a router on {port}")
+            with open(tmp_path / f"{name}.log", "w") as log:
+                procs[name] = subprocess.Popen(
+                    [sys.executable, "-m", "services.cli", *command],
+                    env=env,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+
+        def trained() -> bool:
+            for name, proc in procs.items():
+                log = (tmp_path / f"{name}.log").read_text()
+                assert proc.poll() is None, f"{name} exited:\n{log[-3000:]}"
+            records = [r for r in metrics(run_dir) if r["kind"] == "train"]
+            return bool(records) and records[-1]["n_updates"] > 0
+
+        wait_for(trained, 150, "the learner to train on the actor behind the other router")
+        assert "actor7: acting with weights" in (tmp_path / "actor.log").read_text()
+        for name in ("actor", "learner", "router-b", "router-a"):
+            os.killpg(procs[name].pid, signal.SIGTERM)
+            assert procs[name].wait(30) == 0, name
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
