@@ -37,6 +37,7 @@ from envs import WAHBA, EnvConfig
 __all__ = [
     "ActorConfig",
     "ConfigError",
+    "DashboardConfig",
     "HeadConfig",
     "LearnerConfig",
     "RunConfig",
@@ -211,6 +212,23 @@ class ActorConfig(BaseModel):
     )
 
 
+class DashboardConfig(BaseModel):
+    """The rerun dashboard: the recording ``bpp train`` writes, and the learner's policy probe."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    record: bool = Field(
+        True, description="bpp train: write the dashboard to <output_dir>/<run_id>/dashboard.rrd."
+    )
+    probe_samples: int = Field(
+        256,
+        ge=1,
+        le=4096,
+        description="Rotations the learner draws from its policy at the probe observation at "
+        "each evaluation, for the dashboard's 3-D view.",
+    )
+
+
 class RunConfig(BaseModel):
     """One training run: environment, algorithm, policy head, budget and outputs.
 
@@ -241,6 +259,9 @@ class RunConfig(BaseModel):
         default_factory=LearnerConfig, description="The learner service."
     )
     actor: ActorConfig = Field(default_factory=ActorConfig, description="The actor services.")
+    dashboard: DashboardConfig = Field(
+        default_factory=DashboardConfig, description="The rerun dashboard."
+    )
     total_steps: int = Field(10_000, ge=1, description="Environment steps to train for.")
     eval_every: int = Field(
         2_000, ge=0, description="Evaluate every this many env steps (0: only at the end)."

@@ -36,8 +36,12 @@ actors follow a restarted learner whose version counter went back.
 
 **Outputs** in ``run_dir = output_dir / run_id``: ``config.yaml``,
 ``metrics.jsonl`` (``"kind"`` ``"train"`` every ``log_every`` env steps,
-``"eval"`` at each evaluation) and ``checkpoints/``; metrics are also
-published on ``bpp/<run>/metrics/learner``.
+``"eval"`` at each evaluation) and ``checkpoints/``. Metrics are also
+published on ``bpp/<run>/metrics/learner``: every ``learner.metrics_every_s``,
+with each ``train`` record (the same values), and after each evaluation of
+its own (the record's fields prefixed ``eval/``) and after each checkpoint
+(``checkpoint/step``, ``checkpoint/version``); with each evaluation goes
+the policy probe (:mod:`services.probe`) on ``bpp/<run>/probe/learner``.
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpo
 from services.config import ConfigError, RunConfig
 from services.learner import Learner
 from services.messages import EpisodeReport, MetricsReport, TransitionBatch
+from services.probe import Prober
 from services.transport import Transport
 from services.wire import (
     Limits,
@@ -73,6 +78,7 @@ from services.wire import (
     decode_episodes,
     decode_transitions,
     encode_metrics,
+    encode_probe,
     encode_weights,
 )
 
@@ -101,6 +107,7 @@ RESUMABLE_CHANGES = frozenset(
         "transport",
         "learner",
         "actor",
+        "dashboard",
     }
 )
 #: Batches whose policy-version lag the lag metrics summarise.
@@ -253,6 +260,7 @@ class LearnerService:
         self._lags: deque[int] = deque(maxlen=RECENT_BATCHES)  # policy-version lag of batches
         self._evals: deque[EpisodeReport] = deque(maxlen=64)
         self._eval_group: EnvGroup | None = None
+        self._prober: Prober | None = None
         self._published: tuple[int, int] | None = None
         self._logged: tuple[int, int] | None = None  # (steps, updates) of the last train record
         self._start = time.monotonic()
@@ -343,6 +351,8 @@ class LearnerService:
             _log.error("checkpoint at step %d failed (training goes on): %s", self.steps, err)
             return None
         _log.info("checkpoint %s", path)
+        version = float(self.learner.version)
+        self.publish_metrics({"checkpoint/step": float(self.steps), "checkpoint/version": version})
         return path
 
     def log(self, record: Mapping[str, Any]) -> None:
@@ -480,8 +490,15 @@ class LearnerService:
         """Evaluate the current policy in-process and log an ``eval`` record."""
         if self._eval_group is None:
             self._eval_group = build_eval_group(self.config)
-        result = evaluate(self.learner.algo.policy, self._eval_group, self.config.eval_episodes)
-        self._log_eval(result, self.learner.version, "learner")
+        if self._prober is None:
+            self._prober = Prober(self.config, self._eval_group)
+        policy, version = self.learner.algo.policy, self.learner.version
+        probe = self._prober.probe(policy, self.steps, version, self.incarnation)
+        result = evaluate(policy, self._eval_group, self.config.eval_episodes)
+        self._log_eval(result, version, "learner")
+        values = {f"eval/{k}": v for k, v in result.items()}
+        self.publish_metrics({**values, "eval/version": float(version)})
+        self.transport.put("probe", "learner", encode_probe(probe, self.config.run_id))
         return result
 
     def _log_eval(self, result: dict[str, float], version: int, source: str) -> None:
@@ -540,7 +557,9 @@ class LearnerService:
     def log_train(self) -> None:
         """Append a ``train`` record of :meth:`metrics` to ``metrics.jsonl``."""
         self._logged = (self.steps, self.learner.algo.n_updates)
-        self.log({"kind": "train", "step": self.steps, **self.metrics(), "wall_s": self.elapsed()})
+        metrics = self.metrics()
+        self.log({"kind": "train", "step": self.steps, **metrics, "wall_s": self.elapsed()})
+        self.publish_metrics(metrics)
 
     def publish_acks(self) -> None:
         """The last batch taken from each actor, for actors that pace themselves
@@ -552,9 +571,13 @@ class LearnerService:
         )
         self.transport.put("acks", "learner", encode_metrics(report, self.config.run_id))
 
-    def publish_metrics(self) -> None:
+    def publish_metrics(self, values: Mapping[str, float] | None = None) -> None:
+        """Publish ``values`` (default :meth:`metrics`) on ``bpp/<run>/metrics/learner``."""
         report = MetricsReport(
-            source="learner", step=self.steps, wall_time=time.time(), values=self.metrics()
+            source="learner",
+            step=self.steps,
+            wall_time=time.time(),
+            values=dict(values) if values is not None else self.metrics(),
         )
         self.transport.put("metrics", "learner", encode_metrics(report, self.config.run_id))
 

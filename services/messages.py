@@ -1,5 +1,5 @@
-"""The messages of a run: :class:`TransitionBatch`, :class:`Weights`, :class:`EpisodeReport`
-and :class:`MetricsReport`.
+"""The messages of a run: :class:`TransitionBatch`, :class:`Weights`, :class:`EpisodeReport`,
+:class:`MetricsReport` and :class:`PolicyProbe`.
 
 Each is defined once, in the shape it has on the wire: a small header of JSON
 scalars (``header()``) plus named numpy arrays of fixed dtypes (``arrays()``),
@@ -38,6 +38,15 @@ Array layout of an episode report, ``K`` finished episodes::
     lengths       (K,)   int64
     successes     (K,)   float32   1, 0, or NaN (not reported)
     angle_errors  (K,)   float32   radians, NaN where not reported
+
+Array layout of a policy probe, ``S`` samples of the rotation part of the
+policy at one fixed observation::
+
+    samples     (S, 4)   float32   unit quaternions (w, x, y, z)
+    mode        (4,)     float32   unit quaternion
+    target      (K, 4)   float32   K = 1: the task's target rotation; K = 0: none
+    dispersion  (D,)     float32   Bingham: z (D = 3, z1 <= z2 <= z3 <= 0);
+                                   Gaussian: the 4 standard deviations (D = 4, > 0)
 """
 
 from __future__ import annotations
@@ -56,6 +65,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "EpisodeReport",
     "MetricsReport",
+    "PolicyProbe",
     "TensorSpec",
     "TransitionBatch",
     "Weights",
@@ -415,6 +425,91 @@ class MetricsReport:
             "wall_time": float(self.wall_time),
             "values": {k: (v if math.isfinite(v) else None) for k, v in self.values.items()},
         }
+
+
+#: Largest ``| 1 - ||q|| |`` of a probe's quaternions (float32 rounding of normalised ones).
+PROBE_UNIT_TOLERANCE = 1e-4
+#: Dispersion sizes by head family.
+PROBE_DISPERSIONS = {"bingham": 3, "gaussian": 4}
+
+
+@dataclass(frozen=True)
+class PolicyProbe:
+    """The policy's rotation distribution at a fixed probe observation, at one evaluation.
+
+    ``head`` is ``"bingham"`` or ``"gaussian"`` (the family of the rotation
+    part); ``step``, ``policy_version`` and ``incarnation`` say when and which
+    weights. Arrays: see the module docstring. Every quaternion has unit norm
+    within :data:`PROBE_UNIT_TOLERANCE`.
+    """
+
+    source: str
+    step: int
+    policy_version: int
+    incarnation: int
+    head: Literal["bingham", "gaussian"]
+    samples: np.ndarray
+    mode: np.ndarray
+    target: np.ndarray
+    dispersion: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """ValueError naming the first field whose type, dtype, shape or value is wrong."""
+        owner = "PolicyProbe"
+        _check_str(owner, "source", self.source)
+        _check_int(owner, "step", self.step, 0)
+        _check_int(owner, "policy_version", self.policy_version, 0)
+        _check_int(owner, "incarnation", self.incarnation, 0)
+        if self.head not in PROBE_DISPERSIONS:
+            raise ValueError(f"{owner}.head must be 'bingham' or 'gaussian', got {self.head!r}")
+        for name in ("samples", "target"):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.ndim != 2:
+                raise ValueError(f"{owner}.{name} must be a 2-D numpy array")
+        s, k = self.samples.shape[0], self.target.shape[0]
+        if s < 1 or k > 1:
+            raise ValueError(f"{owner} needs >= 1 sample and at most 1 target, got {s} and {k}")
+        d = PROBE_DISPERSIONS[self.head]
+        _check_arrays(
+            owner,
+            self,
+            {
+                "samples": ((s, 4), np.float32),
+                "mode": ((4,), np.float32),
+                "target": ((k, 4), np.float32),
+                "dispersion": ((d,), np.float32),
+            },
+        )
+        for name in ("samples", "mode", "target", "dispersion"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise ValueError(f"{owner}.{name} holds NaN or inf")
+        for name in ("samples", "mode", "target"):
+            norm = np.linalg.norm(getattr(self, name).astype(np.float64), axis=-1)
+            if norm.size and np.abs(norm - 1).max() > PROBE_UNIT_TOLERANCE:
+                raise ValueError(f"{owner}.{name} holds quaternions that are not unit")
+        z = self.dispersion
+        if self.head == "bingham" and not (z[0] <= z[1] <= z[2] <= 0):
+            raise ValueError(f"{owner}.dispersion (Bingham z) must be ascending and <= 0, got {z}")
+        if self.head == "gaussian" and not (z > 0).all():
+            raise ValueError(f"{owner}.dispersion (Gaussian stds) must be > 0, got {z}")
+
+    def header(self) -> dict[str, Any]:
+        """The JSON part: schema version, sender, step, weights stamp, head family."""
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "source": self.source,
+            "step": int(self.step),
+            "policy_version": int(self.policy_version),
+            "incarnation": int(self.incarnation),
+            "head": self.head,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The array part, in a fixed order."""
+        return {name: getattr(self, name) for name in ("samples", "mode", "target", "dispersion")}
 
 
 def to_flat(state_dict: Mapping[str, Tensor], version: int, incarnation: int = 0) -> Weights:

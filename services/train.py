@@ -19,7 +19,11 @@ Outputs are the learner service's (``run_dir = output_dir / run_id``):
 ``config.yaml``, ``metrics.jsonl`` (``"kind"`` ``"train"`` every
 ``log_every`` steps or ``"eval"`` at each evaluation; ``step`` is env steps;
 ``wall_s``, ``steps_per_s``, ``env_steps_per_s`` and ``updates_per_s`` are
-the only fields that vary between identical runs) and ``checkpoints/``.
+the only fields that vary between identical runs) and ``checkpoints/``, plus
+the rerun dashboard (:mod:`services.dashboard`), fed on the same in-process
+transport: ``dashboard.rrd`` unless ``dashboard.record`` is off (a resumed
+run writes ``dashboard-<incarnation>.rrd``, which merges with the others when
+opened together), and served live with ``serve``.
 
 **Resume.** A checkpoint holds the learner (networks, optimizers, replay
 buffer or PPO counters), the actor's counters, generators and sequence
@@ -44,10 +48,11 @@ from tqdm import tqdm
 from services.actor_service import ActorService
 from services.checkpoint import capture_rng_states, restore_rng_states
 from services.config import RunConfig
+from services.dashboard import Dashboard, DashboardService, Outputs, open_recording
 from services.learner_service import LearnerService
 from services.transport import InProcessHub, InProcessTransport
 
-__all__ = ["train"]
+__all__ = ["dashboard_outputs", "train"]
 
 
 def _actor_state(service: ActorService) -> dict[str, Any]:
@@ -65,8 +70,32 @@ def _restore_actor(service: ActorService, state: dict[str, Any]) -> None:
     restore_rng_states(state["rng"])
 
 
-def train(config: RunConfig, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
+def dashboard_outputs(
+    config: RunConfig, incarnation: int, serve: Outputs | None = None
+) -> Outputs | None:
+    """Where ``bpp train``'s dashboard goes: the run's recording (unless ``dashboard.record``
+    is off) and ``serve``'s server; None for neither."""
+    save = None
+    if config.dashboard.record:
+        name = "dashboard.rrd" if incarnation == 0 else f"dashboard-{incarnation}.rrd"
+        save = config.run_dir / name
+    if serve is None:
+        return Outputs(save=save) if save is not None else None
+    return Outputs(
+        save=save, serve=True, grpc_port=serve.grpc_port, web_port=serve.web_port,
+        bind_ip=serve.bind_ip,
+    )  # fmt: skip
+
+
+def train(
+    config: RunConfig,
+    resume: bool = False,
+    overwrite: bool = False,
+    serve: Outputs | None = None,
+) -> dict[str, Any]:
     """Run (or, with ``resume``, continue) ``config`` to ``total_steps``; see the module doc.
+
+    ``serve``: also serve the dashboard live on its ports (its ``save`` is ignored).
 
     Returns a summary: ``run_dir``, ``steps``, ``version``, ``wall_s`` (this
     leg), ``episode_return_mean`` (last 100 training episodes) and the last
@@ -96,6 +125,12 @@ def train(config: RunConfig, resume: bool = False, overwrite: bool = False) -> d
     )
     if learner.extra_state:
         _restore_actor(actor, learner.extra_state)
+    outputs = dashboard_outputs(config, learner.incarnation, serve)
+    dashboard = None
+    dashboard_transport = InProcessTransport(config.run_id, hub)
+    if outputs is not None:
+        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo))
+        DashboardService(dashboard, dashboard_transport)
     start = time.perf_counter()
     bar = tqdm(
         total=config.total_steps,
@@ -130,5 +165,8 @@ def train(config: RunConfig, resume: bool = False, overwrite: bool = False) -> d
         learner.close()
         learner_transport.close()
         actor.transport.close()
+        dashboard_transport.close()
+        if dashboard is not None:
+            dashboard.close()
     summary["wall_s"] = time.perf_counter() - start
     return summary

@@ -7,6 +7,7 @@ one run (``<run>`` is the run id)::
     bpp/<run>/episodes/<actor>      actor -> learner, UI   finished training episodes
     bpp/<run>/eval/<actor>          actor -> learner, UI   evaluation episodes
     bpp/<run>/metrics/<source>      any -> UI              scalar metrics
+    bpp/<run>/probe/<source>        learner -> UI          the policy's rotation distribution
     bpp/<run>/acks/learner          learner -> actors      the last batch taken from each actor
     bpp/<run>/weights               learner -> actors      every published version
     bpp/<run>/weights/latest        queryable (learner)    the newest version, for joiners
@@ -60,7 +61,7 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 #: Channels that carry frames from many sources, one key segment per source.
-CHANNELS = ("transitions", "episodes", "eval", "metrics", "acks")
+CHANNELS = ("transitions", "episodes", "eval", "metrics", "acks", "probe")
 
 #: ``handler(source, payload)``: ``source`` is the key's last segment (an actor id).
 FrameHandler = Callable[[str, bytes], None]

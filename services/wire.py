@@ -52,9 +52,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from services.messages import (
+    PROBE_DISPERSIONS,
+    PROBE_UNIT_TOLERANCE,
     SCHEMA_VERSION,
     EpisodeReport,
     MetricsReport,
+    PolicyProbe,
     TensorSpec,
     TransitionBatch,
     Weights,
@@ -75,10 +78,12 @@ __all__ = [
     "WireError",
     "decode_episodes",
     "decode_metrics",
+    "decode_probe",
     "decode_transitions",
     "decode_weights",
     "encode_episodes",
     "encode_metrics",
+    "encode_probe",
     "encode_transitions",
     "encode_weights",
 ]
@@ -113,6 +118,7 @@ class Kind(enum.IntEnum):
     WEIGHTS = 2
     EPISODES = 3
     METRICS = 4
+    PROBE = 5
 
 
 class Reason(enum.StrEnum):
@@ -256,6 +262,16 @@ class _MetricsHeader(_Header):
     arrays: tuple[_Array, ...]
 
 
+class _ProbeHeader(_Header):
+    run_id: str
+    source: str
+    step: int
+    policy_version: int
+    incarnation: int
+    head: str
+    arrays: tuple[_Array, ...]
+
+
 # ---- encoding ---------------------------------------------------------------------------
 def _align(n: int) -> int:
     return -(-n // ALIGNMENT) * ALIGNMENT
@@ -318,6 +334,12 @@ def encode_metrics(report: MetricsReport, run_id: str) -> bytes:
     """The frame of a metrics report: all in the header, NaN and inf as ``null``."""
     _check_id("metrics source", report.source)
     return _encode(Kind.METRICS, run_id, report.header(), {})
+
+
+def encode_probe(probe: PolicyProbe, run_id: str) -> bytes:
+    """The frame of a policy probe."""
+    _check_id("probe source", probe.source)
+    return _encode(Kind.PROBE, run_id, probe.header(), probe.arrays())
 
 
 # ---- decoding ---------------------------------------------------------------------------
@@ -700,3 +722,57 @@ def decode_metrics(
         raise WireError(Reason.BAD_VALUE, "a metric has an empty name")
     values = {k: math.nan if v is None else v for k, v in h.values.items()}
     return _build(MetricsReport, source=h.source, step=h.step, wall_time=h.wall_time, values=values)
+
+
+_PROBE_NAMES = ("samples", "mode", "target", "dispersion")
+
+
+def decode_probe(
+    data: bytes | memoryview,
+    run_id: str,
+    limits: Limits = Limits(),
+    source: str | None = None,
+) -> PolicyProbe:
+    """The policy probe in ``data``; ``WireError`` naming the first problem.
+
+    ``source`` as in :func:`decode_metrics`. At least one sample, at most one
+    target, finite unit quaternions, and the head's dispersions (Bingham: 3
+    ascending values <= 0; Gaussian: 4 positive ones).
+    """
+    view, hlen, start = _open(data, Kind.PROBE, limits)
+    h: _ProbeHeader = _parse(_ProbeHeader, view, hlen)
+    _check_common(h, run_id)
+    _check_sender("probe source", h.source, source)
+    _check_counter("step", h.step, 0)
+    _check_counter("policy_version", h.policy_version, 0)
+    _check_counter("incarnation", h.incarnation, 0)
+    if h.head not in PROBE_DISPERSIONS:
+        raise WireError(Reason.BAD_VALUE, f"head must be 'bingham' or 'gaussian', got {h.head!r}")
+    entries = _entries(h, _PROBE_NAMES)
+    s, k = entries["samples"].shape, entries["target"].shape
+    if len(s) != 2 or s[0] < 1 or len(k) != 2 or k[0] > 1:
+        raise WireError(
+            Reason.BAD_SHAPE, f"'samples' must be (S >= 1, 4) and 'target' (0 or 1, 4), got {s}, {k}"
+        )
+    expect = {
+        "samples": ("float32", (s[0], 4)),
+        "mode": ("float32", (4,)),
+        "target": ("float32", (k[0], 4)),
+        "dispersion": ("float32", (PROBE_DISPERSIONS[h.head],)),
+    }
+    a = _arrays(view, hlen, start, h, expect)
+    for name in _PROBE_NAMES:
+        _finite(name, a[name])
+    for name in ("samples", "mode", "target"):
+        q = a[name].astype(np.float64)
+        if q.size and np.abs(np.linalg.norm(q, axis=-1) - 1).max() > PROBE_UNIT_TOLERANCE:
+            raise WireError(Reason.NOT_UNIT_QUATERNION, f"array {name!r} holds non-unit quaternions")
+    return _build(
+        PolicyProbe,
+        source=h.source,
+        step=h.step,
+        policy_version=h.policy_version,
+        incarnation=h.incarnation,
+        head=h.head,
+        **a,
+    )

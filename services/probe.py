@@ -1,0 +1,134 @@
+"""The policy probe: the policy's rotation distribution at one fixed observation.
+
+At each evaluation the learner draws ``dashboard.probe_samples`` rotations
+from its current policy at a *probe observation* that never changes during a
+run, and publishes them with the mode, the dispersions and (Wahba) the target
+rotation as a :class:`~services.messages.PolicyProbe` on
+``bpp/<run>/probe/learner``. The dashboard draws them; watching the samples
+close in on the target is watching the policy learn.
+
+- **Wahba:** the probe observation is a problem drawn from its own seed
+  (``SeedSequence([seed, PROBE_STREAM])``); its ``q*`` is the target.
+- **ManiSkill:** the first observation of the evaluation episodes (episode 0
+  of the evaluation env, always the same); no target rotation.
+
+The rotation part of an action is ``action[0:4]`` on Wahba and the pose
+layout's quaternion ``action[3:7]`` elsewhere. Samples come from the
+prober's own ``torch.Generator`` (the global generator is forked around
+them), so probing never changes what a seeded run trains on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from bpp.distributions.gaussian import DiagGaussian, TanhDiagGaussian
+from bpp.distributions.pose import BinghamRotation, PoseDistribution
+from bpp.rotations import canonicalize
+from envs.factory import WAHBA
+from envs.maniskill.layout import POSE_ACTION_LAYOUT
+from envs.wahba import sample_problems, wahba_streams
+from services.actor import EnvGroup, wahba_points
+from services.config import RunConfig
+from services.messages import PolicyProbe
+
+__all__ = ["PROBE_STREAM", "Prober", "rotation_slot"]
+
+#: Tag of the probe's random streams in ``SeedSequence([seed, PROBE_STREAM])``.
+PROBE_STREAM = 0x5052_4F42
+
+
+def rotation_slot(config: RunConfig) -> slice:
+    """Where an action's quaternion lives: ``[0:4]`` on Wahba, the pose layout's ``[3:7]``."""
+    return slice(0, 4) if config.env.name == WAHBA else POSE_ACTION_LAYOUT.quaternion
+
+
+def _seed(config: RunConfig, part: int) -> int:
+    entropy = [config.seed, PROBE_STREAM, part]
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint32)[0])
+
+
+class Prober:
+    """Probes a policy of the run ``config`` at the run's probe observation (module doc).
+
+    Args:
+        config: the run config; ``dashboard.probe_samples`` samples per probe.
+        eval_group: the evaluation envs, whose first observation is the probe
+            observation outside Wahba (read once, on the first probe).
+    """
+
+    def __init__(self, config: RunConfig, eval_group: EnvGroup | None = None) -> None:
+        self.config = config
+        self.n_samples = config.dashboard.probe_samples
+        self.slot = rotation_slot(config)
+        self.generator = torch.Generator().manual_seed(_seed(config, 1))
+        self._eval_group = eval_group
+        self._obs: np.ndarray | None = None
+        self.target = np.zeros((0, 4), dtype=np.float32)
+        if config.env.name == WAHBA:
+            problem = sample_problems(config.env.wahba, wahba_streams(_seed(config, 0)), 1)
+            self._obs = wahba_points(problem.obs)
+            self.target = problem.q_true.astype(np.float32)
+
+    def observation(self) -> np.ndarray:
+        """The probe observation, ``(1, *obs_shape)`` float32, as actors send observations."""
+        if self._obs is None:
+            if self._eval_group is None:
+                raise ValueError("a ManiSkill probe needs the evaluation envs")
+            self._eval_group.restart([0] * len(self._eval_group.envs))
+            self._obs = self._eval_group.obs[:1].copy()
+        return self._obs
+
+    @torch.no_grad()
+    def probe(
+        self, policy: nn.Module, step: int, version: int, incarnation: int
+    ) -> PolicyProbe:
+        """``n_samples`` rotations of ``policy`` at the probe observation, with its mode and
+        dispersions; raises ValueError for a head whose rotation part is neither a Bingham
+        nor a Gaussian."""
+        device = next(policy.parameters()).device
+        obs = torch.from_numpy(self.observation()).to(device)
+        out = policy(obs)
+        params = (out[0] if isinstance(out, tuple) else out).detach().cpu()
+        head = policy.head
+        family, dispersion = _dispersion(head.distribution(params), self.slot)
+        mode = _unit(head.distribution(params).mode[:, self.slot])[0]
+        # Sampled on the CPU from our own generator, with the global one put back after.
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self.generator.get_state())
+            many = head.distribution(params.expand(self.n_samples, -1)).sample()
+            self.generator.set_state(torch.get_rng_state())
+        return PolicyProbe(
+            source="learner",
+            step=int(step),
+            policy_version=int(version),
+            incarnation=int(incarnation),
+            head=family,
+            samples=_unit(many[:, self.slot]).numpy(),
+            mode=mode.numpy(),
+            target=self.target,
+            dispersion=dispersion,
+        )
+
+
+def _unit(q: Tensor) -> Tensor:
+    """Unit quaternions with ``w >= 0`` (the sign logs use), float32."""
+    q = q.double()
+    return canonicalize(q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)).float()
+
+
+def _dispersion(dist: object, slot: slice) -> tuple[str, np.ndarray]:
+    """``(family, dispersion)`` of the rotation part of ``dist`` (batch of one)."""
+    rotation = dist.rotation if isinstance(dist, PoseDistribution) else dist
+    if isinstance(rotation, BinghamRotation):
+        return "bingham", rotation.bingham.z[0].float().numpy()
+    if isinstance(rotation, TanhDiagGaussian):
+        rotation = rotation.base
+    if isinstance(rotation, DiagGaussian):
+        std = rotation.std[0]
+        if std.shape[-1] != 4:  # a box head over the whole action
+            std = std[slot]
+        return "gaussian", std.float().numpy()
+    raise ValueError(f"no rotation probe for {type(rotation).__name__}")
