@@ -1,7 +1,8 @@
 """The ``bpp`` command line: one subcommand per role.
 
 ``bpp train --config configs/wahba_sac_bpp.yaml [--set key=value ...] [--resume | --overwrite]``
-trains in single-process mode (:mod:`services.train`). ``BPP_<SECTION>__<FIELD>``
+trains in single-process mode (:mod:`services.train`); ``bpp dashboard --run <id>``
+draws a running service's run in rerun (:mod:`services.dashboard`). ``BPP_<SECTION>__<FIELD>``
 environment variables set config fields too (:mod:`services.config`); ``--set``
 wins over them. A bad config, override, variable or run directory prints
 ``bpp: error: ...`` naming the field and exits with status 2.
@@ -19,6 +20,7 @@ import os
 import sys
 import threading
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from services.config import ConfigError, RunConfig, describe_env_overrides, load_config
@@ -51,6 +53,40 @@ def _add_resume_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--serve`` and its ports: rerun's gRPC server plus its web viewer."""
+    parser.add_argument(
+        "--serve",
+        action="store_true",
+        help="serve the dashboard live: a rerun gRPC server and the web viewer",
+    )
+    parser.add_argument(
+        "--grpc-port", type=int, default=9876, metavar="P", help="gRPC port (default 9876)"
+    )
+    parser.add_argument(
+        "--web-port", type=int, default=9090, metavar="Q", help="web viewer port (default 9090)"
+    )
+    parser.add_argument(
+        "--bind-ip",
+        default="0.0.0.0",
+        metavar="IP",
+        help="address the gRPC server binds (default 0.0.0.0; 127.0.0.1 for this host only)",
+    )
+
+
+def _serve_outputs(args: argparse.Namespace) -> Any:
+    from services.dashboard import Outputs
+
+    return Outputs(
+        save=Path(args.save) if getattr(args, "save", None) else None,
+        serve=args.serve,
+        grpc_port=args.grpc_port,
+        web_port=args.web_port,
+        bind_ip=args.bind_ip,
+        connect=getattr(args, "connect", None),
+    )
+
+
 def _load(args: argparse.Namespace) -> RunConfig:
     return load_config(args.config, args.overrides, environ=os.environ)
 
@@ -72,12 +108,14 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     )
     _add_config_arguments(train)
     _add_resume_arguments(train)
+    _add_serve_arguments(train)
 
 
 def _run_train(args: argparse.Namespace) -> int:
     from services.train import train
 
-    summary = train(_load(args), resume=args.resume, overwrite=args.overwrite)
+    serve = _serve_outputs(args) if args.serve else None
+    summary = train(_load(args), resume=args.resume, overwrite=args.overwrite, serve=serve)
     print(
         f"done: {summary['steps']} env steps, weights version {summary['version']}, "
         f"{summary['wall_s']:.1f} s; train episode_return_mean "
@@ -318,6 +356,59 @@ def _run_launch(args: argparse.Namespace) -> int:
     return result.status
 
 
+# ---- bpp dashboard --------------------------------------------------------------
+def _add_dashboard(commands: argparse._SubParsersAction) -> None:
+    dashboard = commands.add_parser(
+        "dashboard",
+        help="draw a running service's run in rerun (serve, stream to a viewer, or save)",
+        description="Subscribe to a run's metrics, episodes, evaluations, policy probes and "
+        "liveliness over Zenoh and log them to rerun, until SIGTERM or Ctrl-C. --serve may "
+        "go with --save.",
+    )
+    dashboard.add_argument(
+        "--run", default=None, metavar="ID", help="the run id (default: the config's run_id)"
+    )
+    dashboard.add_argument(
+        "--config", default=None, help="the run's YAML config (transport, algo; optional)"
+    )
+    dashboard.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set transport.connect=[tcp/router:7447]",
+    )
+    _add_serve_arguments(dashboard)
+    dashboard.add_argument(
+        "--connect", default=None, metavar="URL", help="stream to a running viewer's gRPC URL"
+    )
+    dashboard.add_argument("--save", default=None, metavar="FILE.rrd", help="write a recording")
+
+
+def _run_dashboard(args: argparse.Namespace) -> int:
+    from services.dashboard import Dashboard, DashboardService, open_recording
+    from services.wire import Limits
+
+    overrides = [*args.overrides, *([f"run_id={args.run}"] if args.run is not None else [])]
+    config = load_config(args.config, overrides, environ=os.environ)
+    try:
+        outputs = _serve_outputs(args)
+    except ValueError:
+        raise ConfigError("bpp dashboard needs --serve, --connect URL or --save FILE.rrd") from None
+
+    def body(transport: Any, stop: threading.Event) -> int:
+        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo))
+        DashboardService(dashboard, transport, Limits.from_config(config.transport))
+        logging.getLogger("services").info("dashboard of run %s: listening", config.run_id)
+        stop.wait()
+        transport.close()  # no more frames, then the recording's last bytes
+        dashboard.close()
+        return 0
+
+    return _serve("dashboard", 1, config, body)
+
+
 #: name -> (declare arguments, run); the order is the order of ``bpp --help``.
 COMMANDS: dict[
     str,
@@ -328,6 +419,7 @@ COMMANDS: dict[
     "learner": (_add_learner, _run_learner),
     "actor": (_add_actor, _run_actor),
     "launch": (_add_launch, _run_launch),
+    "dashboard": (_add_dashboard, _run_dashboard),
 }
 
 

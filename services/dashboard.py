@@ -93,7 +93,10 @@ _ACTOR_SERIES = {
 }
 _AXIS_COLORS = np.array([[230, 60, 60], [60, 200, 60], [70, 110, 240]], dtype=np.uint8)
 _TARGET_COLORS = np.array([[255, 190, 190], [190, 255, 190], [190, 210, 255]], dtype=np.uint8)
-_DISPERSION_NAMES = {"bingham": ("z1", "z2", "z3"), "gaussian": ("std_w", "std_x", "std_y", "std_z")}
+_DISPERSION_NAMES = {
+    "bingham": ("z1", "z2", "z3"),
+    "gaussian": ("std_w", "std_x", "std_y", "std_z"),
+}
 
 
 def blueprint(algo: str = "sac") -> rrb.Blueprint:
@@ -188,7 +191,8 @@ def _great_circles(n: int = 96) -> list[np.ndarray]:
 
 def _axes(q: np.ndarray) -> np.ndarray:
     """``(..., 3, 3)``: row ``i`` is ``R(q) e_i``, the rotated ``i``-th axis."""
-    return quat_to_matrix(torch.from_numpy(np.asarray(q, dtype=np.float64))).transpose(-1, -2).numpy()
+    matrices = quat_to_matrix(torch.from_numpy(np.asarray(q, dtype=np.float64)))
+    return matrices.transpose(-1, -2).numpy()
 
 
 def _finite_mean(a: np.ndarray) -> float | None:
@@ -326,7 +330,8 @@ class Dashboard:
                 return
             (members.add if alive else members.discard)(ident)
             self._at(self.learner_step, time.time())
-            self._text(f"{role} {ident} {'joined' if alive else 'left'}", "INFO" if alive else "WARN")
+            event = "joined" if alive else "left"
+            self._text(f"{role} {ident} {event}", "INFO" if alive else "WARN")
             if role == "actor":
                 self._scalar("actors/alive", float(len(members)))
 
@@ -350,15 +355,15 @@ class DashboardService:
     Args:
         dashboard: where the decoded messages go.
         transport: an open transport of the run.
-        limits: size caps applied before decoding.
+        limits: size caps applied before decoding (default :class:`Limits`).
     """
 
     def __init__(
-        self, dashboard: Dashboard, transport: Transport, limits: Limits = Limits()
+        self, dashboard: Dashboard, transport: Transport, limits: Limits | None = None
     ) -> None:
         self.dashboard = dashboard
         self.transport = transport
-        self.limits = limits
+        self.limits = limits if limits is not None else Limits()
         self.received: dict[str, int] = {}
         self._count_lock = threading.Lock()
         transport.subscribe("metrics", self._handler("metrics", self._on_metrics))

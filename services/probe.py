@@ -82,9 +82,7 @@ class Prober:
         return self._obs
 
     @torch.no_grad()
-    def probe(
-        self, policy: nn.Module, step: int, version: int, incarnation: int
-    ) -> PolicyProbe:
+    def probe(self, policy: nn.Module, step: int, version: int, incarnation: int) -> PolicyProbe:
         """``n_samples`` rotations of ``policy`` at the probe observation, with its mode and
         dispersions; raises ValueError for a head whose rotation part is neither a Bingham
         nor a Gaussian."""

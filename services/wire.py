@@ -752,7 +752,8 @@ def decode_probe(
     s, k = entries["samples"].shape, entries["target"].shape
     if len(s) != 2 or s[0] < 1 or len(k) != 2 or k[0] > 1:
         raise WireError(
-            Reason.BAD_SHAPE, f"'samples' must be (S >= 1, 4) and 'target' (0 or 1, 4), got {s}, {k}"
+            Reason.BAD_SHAPE,
+            f"'samples' must be (S >= 1, 4) and 'target' (0 or 1, 4), got {s} and {k}",
         )
     expect = {
         "samples": ("float32", (s[0], 4)),
@@ -766,7 +767,9 @@ def decode_probe(
     for name in ("samples", "mode", "target"):
         q = a[name].astype(np.float64)
         if q.size and np.abs(np.linalg.norm(q, axis=-1) - 1).max() > PROBE_UNIT_TOLERANCE:
-            raise WireError(Reason.NOT_UNIT_QUATERNION, f"array {name!r} holds non-unit quaternions")
+            raise WireError(
+                Reason.NOT_UNIT_QUATERNION, f"array {name!r} holds quaternions that are not unit"
+            )
     return _build(
         PolicyProbe,
         source=h.source,

@@ -1,0 +1,402 @@
+"""The rerun dashboard: the probe message, what a recording holds (read back with rerun's own
+reader), ``bpp dashboard`` beside a running service, and the served viewer in a real browser.
+
+Every process a test starts runs in its own process group and is ended by it; every wait
+is bounded. The browser test saves its screenshot under ``test-artifacts/`` (git-ignored).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+rr = pytest.importorskip("rerun", reason="rerun-sdk is not installed")
+
+from services.config import validate_config  # noqa: E402
+from services.dashboard import Dashboard, DashboardService, Outputs, open_recording  # noqa: E402
+from services.learner import Learner  # noqa: E402
+from services.learner_service import env_spaces  # noqa: E402
+from services.messages import PolicyProbe  # noqa: E402
+from services.probe import Prober  # noqa: E402
+from services.train import train  # noqa: E402
+from services.transport import InProcessHub, InProcessTransport  # noqa: E402
+from services.wire import Reason, WireError, decode_probe, encode_metrics, encode_probe  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+NET = {
+    "encoder": "pointnet",
+    "pointnet": {"conv_widths": [8, 16], "head_widths": [16], "features_dim": 16},
+    "hidden": [16],
+}
+
+
+def tiny(tmp_path: Path, run_id: str = "dash", **top):
+    data = {
+        "run_id": run_id,
+        "seed": 2,
+        "env": {"num_envs": 4, "wahba": {"n_matches": 8}},
+        "algo": "sac",
+        "head": {"kind": "bpp_rotation"},
+        "sac": {"buffer_size": 500, "batch_size": 16, "learning_starts": 16, "net": NET},
+        "total_steps": 96,
+        "eval_every": 32,
+        "eval_episodes": 20,
+        "log_every": 16,
+        "output_dir": str(tmp_path),
+        "progress": False,
+        **top,
+    }
+    return validate_config(data)
+
+
+def read_rrd(path: Path) -> dict[str, list[dict]]:
+    """Rows by entity path (no leading slash), each a dict of columns, from rerun's reader."""
+    out: dict[str, list[dict]] = {}
+    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
+        columns = chunk.to_record_batch().to_pydict()
+        n = len(next(iter(columns.values())))
+        rows = out.setdefault(str(chunk.entity_path).lstrip("/"), [])
+        rows.extend({k: v[i] for k, v in columns.items()} for i in range(n))
+    return out
+
+
+def series(rows: list[dict]) -> dict[int, float]:
+    """``step -> value`` of a Scalars entity (the last value logged at a step)."""
+    return {r["step"]: r["Scalars:scalars"][0] for r in sorted(rows, key=lambda r: r["step"])}
+
+
+def texts(rows: list[dict]) -> list[str]:
+    return [r["TextLog:text"][0] for r in rows]
+
+
+def make_probe(**change) -> PolicyProbe:
+    fields = {
+        "source": "learner",
+        "step": 64,
+        "policy_version": 3,
+        "incarnation": 0,
+        "head": "bingham",
+        "samples": np.array([[1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float32),
+        # 90 degrees about z: x -> y, y -> -x.
+        "mode": np.array([math.sqrt(0.5), 0, 0, math.sqrt(0.5)], dtype=np.float32),
+        "target": np.array([[1, 0, 0, 0]], dtype=np.float32),
+        "dispersion": np.array([-30, -20, -10], dtype=np.float32),
+    }
+    return PolicyProbe(**{**fields, **change})
+
+
+# ---- the probe message ---------------------------------------------------------------
+def test_probe_frames_round_trip_and_bad_ones_are_rejected_with_reasons():
+    probe = make_probe()
+    back = decode_probe(encode_probe(probe, "r"), "r", source="learner")
+    for name in ("samples", "mode", "target", "dispersion"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(probe, name))
+    assert (back.head, back.step, back.policy_version) == ("bingham", 64, 3)
+    gaussian = make_probe(head="gaussian", target=np.zeros((0, 4), np.float32),
+                          dispersion=np.ones(4, np.float32))  # fmt: skip
+    assert decode_probe(encode_probe(gaussian, "r"), "r").target.shape == (0, 4)
+
+    frame = bytearray(encode_probe(probe, "r"))
+    start = len(frame) - 4 * (2 * 4 + 4 + 4 + 3)  # the samples are the first array
+    frame[start : start + 4] = np.float32(2.0).tobytes()  # |q| = 2
+    with pytest.raises(WireError) as err:
+        decode_probe(bytes(frame), "r")
+    assert err.value.reason == Reason.NOT_UNIT_QUATERNION
+    with pytest.raises(WireError) as err:
+        decode_probe(encode_probe(probe, "r"), "other")
+    assert err.value.reason == Reason.WRONG_RUN
+    with pytest.raises(ValueError, match="ascending"):
+        make_probe(dispersion=np.array([-1, -2, -3], dtype=np.float32))
+
+
+def test_prober_samples_from_its_own_generator_and_leaves_the_global_one_alone(tmp_path):
+    config = tiny(tmp_path)
+    obs_shape, space = env_spaces(config)
+    torch.manual_seed(0)
+    policy = Learner(config, obs_shape, space).algo.policy
+    state = torch.get_rng_state()
+    first = Prober(config).probe(policy, 0, 0, 0)
+    assert torch.equal(torch.get_rng_state(), state)
+    again = Prober(config).probe(policy, 0, 0, 0)
+    np.testing.assert_array_equal(first.samples, again.samples)  # seeded by the run seed
+    assert first.samples.shape == (config.dashboard.probe_samples, 4)
+    np.testing.assert_allclose(np.linalg.norm(first.samples, axis=1), 1, atol=1e-5)
+    assert first.samples[:, 0].min() >= 0 and first.target.shape == (1, 4)
+    assert first.dispersion[0] <= first.dispersion[1] <= first.dispersion[2] <= 0
+
+
+# ---- what a recording holds -----------------------------------------------------------
+def test_probe_is_drawn_as_rotated_axes_and_bad_frames_are_logged(tmp_path):
+    path = tmp_path / "d.rrd"
+    dashboard = Dashboard(open_recording("r", Outputs(save=path)))
+    hub = InProcessHub()
+    sender = InProcessTransport("r", hub)
+    DashboardService(dashboard, InProcessTransport("r", hub))
+    sender.put("probe", "learner", encode_probe(make_probe(), "r"))
+    sender.put("metrics", "learner", b"not a frame at all")
+    sender.declare_alive("actor", "actor7")
+    sender.close()
+    dashboard.close()
+    rows = read_rrd(path)
+    points = np.array(rows["policy/samples"][0]["Points3D:positions"])
+    # identity, then 180 degrees about z: x -> -x, y -> -y, z -> z
+    expected = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, 1]]
+    np.testing.assert_allclose(points, expected, atol=1e-6)
+    mode = np.array(rows["policy/mode"][0]["Arrows3D:vectors"])
+    np.testing.assert_allclose(mode, [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-6)
+    assert series(rows["angle_error_deg/probe_mode"]) == {64: pytest.approx(90, abs=1e-3)}
+    assert series(rows["dispersion/z1"]) == {64: -30.0}
+    log = texts(rows["log"])
+    assert any("rejected a frame on metrics/learner: bad_magic" in t for t in log), log
+    assert "actor actor7 joined" in log and "actor actor7 left" in log
+    assert series(rows["messages/rejected_by_dashboard"]) == {0: 1.0}
+    assert [r["Scalars:scalars"][0] for r in rows["actors/alive"]] == [1.0, 0.0]
+
+
+def test_bpp_train_records_the_run_as_metrics_jsonl_says(tmp_path):
+    config = tiny(tmp_path, checkpoint_every=48)
+    train(config)
+    run_dir = config.run_dir
+    rows = read_rrd(run_dir / "dashboard.rrd")
+    records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    train_records = [r for r in records if r["kind"] == "train"]
+    evals = [r for r in records if r["kind"] == "eval"]
+    returns = series(rows["return/train/mean"])
+    logged = {r["step"]: r["episode_return_mean"] for r in train_records}
+    assert len(logged) >= 5
+    for step, value in logged.items():
+        assert returns[step] == pytest.approx(value, rel=1e-12), step
+    eval_returns = series(rows["return/eval/learner"])
+    assert eval_returns == {r["step"]: pytest.approx(r["return_mean"]) for r in evals}
+    assert series(rows["angle_error_deg/eval/learner"]) == {
+        r["step"]: pytest.approx(r["angle_error_deg"]) for r in evals
+    }
+    critic = series(rows["loss/critic"])
+    for r in train_records:
+        if "train/critic_loss" in r:
+            assert critic[r["step"]] == pytest.approx(r["train/critic_loss"])
+    # One probe per evaluation, the first one included, each of unit-norm points.
+    probes = rows["policy/samples"]
+    assert sorted(r["step"] for r in probes) == [r["step"] for r in evals]
+    assert evals[0]["step"] == 32
+    for r in probes:
+        points = np.array(r["Points3D:positions"])
+        assert points.shape == (3 * config.dashboard.probe_samples, 3)
+        np.testing.assert_allclose(np.linalg.norm(points, axis=1), 1, atol=1e-5)
+    assert len(rows["policy/target"]) == len(evals) and len(rows["policy/mode"]) == len(evals)
+    assert set(series(rows["dispersion/z3"])) == {r["step"] for r in evals}
+    for path in ("entropy/temperature", "throughput/consumed", "replay_ratio/achieved",
+                 "lag/mean", "messages/rejected_by_learner", "return/train/actor0"):  # fmt: skip
+        assert path in rows, path
+    assert "wall" in rows["loss/critic"][0]
+    log = texts(rows["log"])
+    assert "actor actor0 joined" in log and any("checkpoint at step 48" in t for t in log), log
+
+
+def test_the_recording_switch_and_determinism(tmp_path):
+    on = tiny(tmp_path / "on", total_steps=48)
+    off = tiny(tmp_path / "off", total_steps=48, dashboard={"record": False})
+    train(on)
+    train(off)
+    assert (on.run_dir / "dashboard.rrd").exists() and not (off.run_dir / "dashboard.rrd").exists()
+    timing = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s")
+
+    def records(run_dir):
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        return [{k: v for k, v in json.loads(x).items() if k not in timing} for x in lines]
+
+    assert records(on.run_dir) == records(off.run_dir)
+
+
+# ---- processes ------------------------------------------------------------------------
+class Procs:
+    """Processes started by a test, each in its own process group; all ended at exit."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str, module: bool = True) -> subprocess.Popen:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+        command = [sys.executable, "-m", "services.cli", *args] if module else list(args)
+        with open(self.tmp / f"{name}.log", "w") as log:
+            proc = subprocess.Popen(
+                command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
+                start_new_session=True,
+            )  # fmt: skip
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()
+
+    def stop(self, name: str, timeout_s: float = 20.0) -> int:
+        proc = self.procs[name]
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            return proc.wait(5)
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.close()
+
+
+def wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.mark.slow
+def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
+    pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    config = tmp_path / "c.yaml"
+    data = {
+        "run_id": "live",
+        "seed": 1,
+        "env": {"num_envs": 4, "wahba": {"n_matches": 8}},
+        "sac": {"buffer_size": 2000, "batch_size": 16, "learning_starts": 64, "net": NET},
+        "total_steps": 1600,
+        "eval_every": 800,
+        "eval_episodes": 20,
+        "log_every": 200,
+        "output_dir": str(tmp_path / "runs"),
+        "progress": False,
+        "actor": {"steps_per_batch": 4, "max_unconsumed": 2},
+        "learner": {"metrics_every_s": 0.5},
+        "transport": {"connect": [endpoint]},
+    }
+    config.write_text(json.dumps(data))
+    rrd = tmp_path / "live.rrd"
+    # The dashboard first: it waits for the router that bpp launch starts.
+    procs.start("dashboard", "dashboard", "--run", "live", "--config", str(config),
+                "--save", str(rrd))  # fmt: skip
+    launch = procs.start("launch", "launch", "--config", str(config), "--actors", "2",
+                         "--router", endpoint)  # fmt: skip
+    try:
+        launch.wait(90)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("bpp launch did not finish:\n" + procs.log("launch")) from None
+    assert launch.returncode == 0, procs.log("launch")
+    assert procs.stop("dashboard") == 0, procs.log("dashboard")
+    assert "dashboard: closed" in procs.log("dashboard")
+    rows = read_rrd(rrd)
+    for actor in ("actor0", "actor1"):
+        assert f"metrics/{actor}/steps_per_s" in rows, sorted(rows)
+        assert f"throughput/produced/{actor}" in rows and f"return/train/{actor}" in rows
+    for path in ("metrics/learner/n_updates", "return/train/mean", "loss/critic", "lag/max"):
+        assert path in rows, path
+    steps = series(rows["metrics/learner/num_timesteps"])
+    assert max(steps.values()) == 1600
+    assert len(rows["policy/samples"]) >= 2  # the evaluation at 800 and the final one
+    log = texts(rows["log"])
+    assert "actor actor0 joined" in log and "actor actor1 joined" in log, log
+
+
+SERVE = r"""
+import sys, time
+from services.config import validate_config
+from services.dashboard import Dashboard, Outputs, open_recording
+from services.learner import Learner
+from services.learner_service import env_spaces
+from services.messages import MetricsReport
+from services.probe import Prober
+
+grpc_port, web_port = int(sys.argv[1]), int(sys.argv[2])
+config = validate_config({"env": {"wahba": {"n_matches": 8}}})
+obs_shape, space = env_spaces(config)
+policy = Learner(config, obs_shape, space).algo.policy
+outputs = Outputs(serve=True, grpc_port=grpc_port, web_port=web_port, bind_ip="127.0.0.1")
+dashboard = Dashboard(open_recording("browser", outputs))
+prober = Prober(config)
+for i in range(40):
+    values = {"episode_return_mean": -6 + i / 10, "train/critic_loss": 1 / (1 + i)}
+    dashboard.log_metrics(MetricsReport("learner", 100 * i, time.time(), values))
+dashboard.log_probe(prober.probe(policy, 4000, 40, 0))
+dashboard.rec.flush()
+print("serving", flush=True)
+time.sleep(float(sys.argv[3]))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (make setup installs it)")
+def test_the_served_viewer_renders_in_headless_chromium(procs, tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    from conftest import pick_free_port
+
+    grpc_port, web_port = pick_free_port(), pick_free_port()
+    server = procs.start(
+        "serve", sys.executable, "-c", SERVE, str(grpc_port), str(web_port), "150", module=False
+    )
+    wait_for(lambda: "serving" in procs.log("serve") or server.poll() is not None, 60, "serving")
+    assert server.poll() is None, procs.log("serve")
+    grpc = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+    url = f"http://127.0.0.1:{web_port}/?url={grpc}"
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "dashboard-browser.png"
+    flags = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
+             "--enable-unsafe-swiftshader", "--disable-background-networking",
+             "--disable-component-update", "--no-first-run"]  # fmt: skip
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=flags)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url, timeout=30_000)
+            page.wait_for_selector("canvas", timeout=30_000)
+            deadline = time.monotonic() + 75
+            variance = 0.0
+            while time.monotonic() < deadline:
+                page.wait_for_timeout(5_000)
+                box = page.locator("canvas").first.bounding_box()
+                page.screenshot(path=str(shot))
+                variance = _canvas_variance(shot, box)
+                if variance > 100:
+                    break
+        finally:
+            browser.close()
+    assert variance > 100, f"the viewer's canvas stayed blank (variance {variance:.1f}); see {shot}"
+
+
+def _canvas_variance(png: Path, box: dict | None) -> float:
+    """Pixel variance of the screenshot inside the canvas (grey levels)."""
+    from PIL import Image
+
+    image = np.asarray(Image.open(png).convert("L"), dtype=np.float64)
+    if box is not None:
+        x0, y0 = int(box["x"]), int(box["y"])
+        image = image[y0 : y0 + int(box["height"]), x0 : x0 + int(box["width"])]
+    return float(image.var())
