@@ -7,6 +7,7 @@ PY     := $(VENV)/bin/python
 BPP    := $(VENV)/bin/bpp
 STAMP  := $(VENV)/.bpp-installed
 VULKAN := $(VENV)/.vulkan-ready
+CHROMIUM := $(VENV)/.chromium-ready
 KERNELS := $(VENV)/.kernels-built
 CONFIG ?= configs/wahba_sac_bpp.yaml
 ACTORS ?= 2
@@ -24,7 +25,7 @@ PY_SUPPORTED := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] < (3, 1
 
 .PHONY: setup run train resume test lint bench clean
 
-setup: $(STAMP) $(VULKAN) $(KERNELS)
+setup: $(STAMP) $(VULKAN) $(CHROMIUM) $(KERNELS)
 
 # The interpreter is checked before a venv is made from it. torch comes first,
 # pinned to the CPU build on local disk; an unpinned torch would pull a
@@ -51,6 +52,14 @@ $(STAMP): pyproject.toml
 # failure stops the setup, and in CI (CI=true) so does exit 3's case.
 $(VULKAN): scripts/setup_vulkan.sh $(STAMP)
 	@bash scripts/setup_vulkan.sh $(PY); status=$$?; \
+	if [ $$status -eq 0 ]; then touch $@; elif [ $$status -ne 3 ]; then exit $$status; fi
+
+# The dashboard's real-browser test drives Debian's chromium through Playwright.
+# Where the script cannot install it (not root, not Debian) it warns and exits
+# 3, the setup goes on and that test skips; as with Vulkan, that outcome is not
+# stamped, and in CI (CI=true) it fails the setup.
+$(CHROMIUM): scripts/setup_chromium.sh $(STAMP)
+	@bash scripts/setup_chromium.sh; status=$$?; \
 	if [ $$status -eq 0 ]; then touch $@; elif [ $$status -ne 3 ]; then exit $$status; fi
 
 # The C++ kernels (bpp/kernels) compile in a few seconds each; building them

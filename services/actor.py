@@ -23,7 +23,7 @@ Other observations pass unchanged.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +42,7 @@ __all__ = [
     "Actor",
     "EnvGroup",
     "Episodes",
+    "StepObserver",
     "episode_seed",
     "evaluate",
     "run_episodes",
@@ -362,17 +363,25 @@ class Actor:
         self.group.close()
 
 
+#: ``on_step(group, action)``: called before each step of an evaluation (it may only read).
+StepObserver = Callable[["EnvGroup", np.ndarray], None]
+
+
 @torch.no_grad()
-def run_episodes(policy: nn.Module, group: EnvGroup, n_episodes: int) -> Episodes:
+def run_episodes(
+    policy: nn.Module, group: EnvGroup, n_episodes: int, on_step: StepObserver | None = None
+) -> Episodes:
     """At least ``n_episodes`` episodes acting with the mode (``deterministic=True``).
 
     The group is restarted at episode 0 first, so every evaluation sees the
-    same episodes.
+    same episodes. ``on_step(group, action)`` sees each step before it is taken.
     """
     group.restart([0] * len(group.envs))
     episodes = Episodes.empty()
     while len(episodes.returns) < n_episodes:
         action = policy.act(torch.from_numpy(group.obs), deterministic=True).numpy()
+        if on_step is not None:
+            on_step(group, action)
         group.step(action, episodes)
     return episodes
 
@@ -395,6 +404,8 @@ def summarize(episodes: Episodes, n_episodes: int) -> dict[str, float]:
     }
 
 
-def evaluate(policy: nn.Module, group: EnvGroup, n_episodes: int) -> dict[str, float]:
+def evaluate(
+    policy: nn.Module, group: EnvGroup, n_episodes: int, on_step: StepObserver | None = None
+) -> dict[str, float]:
     """:func:`summarize` of :func:`run_episodes`: the mode action's mean return etc."""
-    return summarize(run_episodes(policy, group, n_episodes), n_episodes)
+    return summarize(run_episodes(policy, group, n_episodes, on_step), n_episodes)

@@ -387,6 +387,7 @@ def _add_dashboard(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_dashboard(args: argparse.Namespace) -> int:
+    from envs import WAHBA
     from services.dashboard import Dashboard, DashboardService, open_recording
     from services.wire import Limits
 
@@ -398,7 +399,8 @@ def _run_dashboard(args: argparse.Namespace) -> int:
         raise ConfigError("bpp dashboard needs --serve, --connect URL or --save FILE.rrd") from None
 
     def body(transport: Any, stop: threading.Event) -> int:
-        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo))
+        maniskill = config.env.name != WAHBA
+        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo, maniskill))
         DashboardService(dashboard, transport, Limits.from_config(config.transport))
         logging.getLogger("services").info("dashboard of run %s: listening", config.run_id)
         stop.wait()

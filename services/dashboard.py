@@ -99,10 +99,10 @@ _DISPERSION_NAMES = {
 }
 
 
-def blueprint(algo: str = "sac") -> rrb.Blueprint:
+def blueprint(algo: str = "sac", maniskill: bool = False) -> rrb.Blueprint:
     """The default layout: the policy's rotation distribution and the log on the left, the
     curves in a grid on the right (``algo`` ``"ppo"`` shows KL and clip fraction instead
-    of the replay ratio)."""
+    of the replay ratio; ``maniskill`` adds the end-effector poses of the evaluations)."""
 
     def series(origin: str, name: str) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(origin=origin, name=name)
@@ -122,17 +122,21 @@ def blueprint(algo: str = "sac") -> rrb.Blueprint:
         series("/messages", "Rejected, dropped, lost"),
         series("/dispersion", "Dispersions"),
     ]
+    left: list[Any] = [
+        rrb.Spatial3DView(origin="/policy", name="Policy rotation distribution", line_grid=False)
+    ]
+    if maniskill:
+        left.append(rrb.Spatial3DView(origin="/ee", name="End effector in evaluation (base frame)"))
+    left.append(rrb.TextLogView(origin="/log", name="Log"))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial3DView(origin="/policy", name="Policy rotation distribution"),
-                rrb.TextLogView(origin="/log", name="Log"),
-                row_shares=[3, 1],
-            ),
+            rrb.Vertical(*left, row_shares=[3, *([3] if maniskill else []), 1]),
             rrb.Grid(*curves, grid_columns=3),
             column_shares=[2, 3],
         ),
-        collapse_panels=True,
+        rrb.TimePanel(timeline="step", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
     )
 
 
@@ -157,7 +161,9 @@ class Outputs:
             raise ValueError("a dashboard needs an output: save, serve or connect")
 
 
-def open_recording(run_id: str, outputs: Outputs, algo: str = "sac") -> rr.RecordingStream:
+def open_recording(
+    run_id: str, outputs: Outputs, algo: str = "sac", maniskill: bool = False
+) -> rr.RecordingStream:
     """A recording of run ``run_id`` sent to ``outputs``, with the default :func:`blueprint`.
 
     The recording id is the run id, so the recordings of one run (a resumed
@@ -174,7 +180,7 @@ def open_recording(run_id: str, outputs: Outputs, algo: str = "sac") -> rr.Recor
         sinks.append(server)
     if outputs.connect is not None:
         sinks.append(rr.GrpcSink(outputs.connect))
-    rec.set_sinks(*sinks, default_blueprint=blueprint(algo))
+    rec.set_sinks(*sinks, default_blueprint=blueprint(algo, maniskill))
     if server is not None:
         rr.serve_web_viewer(web_port=outputs.web_port, open_browser=False, connect_to=server.uri)
         _log.info(
@@ -298,7 +304,10 @@ class Dashboard:
         on the unit sphere (red, green, blue); ``policy/mode``: the mode's
         axes as bold arrows; ``policy/target``: the target's axes (pale, thin);
         ``dispersion/<name>``: the dispersions (Bingham z, Gaussian stds);
-        ``angle_error_deg/probe_mode``: the mode's angle to the target.
+        ``angle_error_deg/probe_mode``: the mode's angle to the target;
+        ``ee/achieved`` and ``ee/target``: the evaluation's end-effector poses, one
+        transform per control step on the time line ``eval_step`` (the last one at the
+        evaluation's ``step``), and their paths ``ee/achieved_path``, ``ee/target_path``.
         """
         samples = _axes(probe.samples).reshape(-1, 3).astype(np.float32)
         colors = np.tile(_AXIS_COLORS, (probe.samples.shape[0], 1))
@@ -321,6 +330,22 @@ class Dashboard:
                 )
                 dot = abs(float(np.dot(probe.mode.astype(np.float64), probe.target[0])))
                 self._scalar("angle_error_deg/probe_mode", math.degrees(2 * math.acos(min(dot, 1))))
+            self._poses("ee/achieved", probe.ee_achieved, _AXIS_COLORS[0])
+            self._poses("ee/target", probe.ee_target, _TARGET_COLORS[2])
+
+    def _poses(self, path: str, poses: np.ndarray, color: np.ndarray) -> None:
+        if not poses.shape[0]:
+            return
+        self.rec.log(f"{path}_path", rr.LineStrips3D([poses[:, :3]], colors=color, radii=0.003))
+        for t, pose in enumerate(poses):
+            self.rec.set_time("eval_step", sequence=t)
+            w, x, y, z = pose[3:].tolist()
+            self.rec.log(
+                path,
+                rr.Transform3D(translation=pose[:3], quaternion=rr.Quaternion(xyzw=[x, y, z, w])),
+                rr.TransformAxes3D(0.06),
+            )
+        self.rec.disable_timeline("eval_step")
 
     def log_alive(self, role: str, ident: str, alive: bool) -> None:
         """A liveliness token came or went: a text line and ``actors/alive``."""

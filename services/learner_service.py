@@ -69,7 +69,7 @@ from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpo
 from services.config import ConfigError, RunConfig
 from services.learner import Learner
 from services.messages import EpisodeReport, MetricsReport, TransitionBatch
-from services.probe import Prober
+from services.probe import EvalTrace, Prober
 from services.transport import Transport
 from services.wire import (
     Limits,
@@ -491,10 +491,11 @@ class LearnerService:
         if self._eval_group is None:
             self._eval_group = build_eval_group(self.config)
         if self._prober is None:
-            self._prober = Prober(self.config, self._eval_group)
+            self._prober = Prober(self.config)
         policy, version = self.learner.algo.policy, self.learner.version
-        probe = self._prober.probe(policy, self.steps, version, self.incarnation)
-        result = evaluate(policy, self._eval_group, self.config.eval_episodes)
+        trace = EvalTrace()
+        result = evaluate(policy, self._eval_group, self.config.eval_episodes, on_step=trace)
+        probe = self._prober.probe(policy, self.steps, version, self.incarnation, trace)
         self._log_eval(result, version, "learner")
         values = {f"eval/{k}": v for k, v in result.items()}
         self.publish_metrics({**values, "eval/version": float(version)})

@@ -47,6 +47,11 @@ policy at one fixed observation::
     target      (K, 4)   float32   K = 1: the task's target rotation; K = 0: none
     dispersion  (D,)     float32   Bingham: z (D = 3, z1 <= z2 <= z3 <= 0);
                                    Gaussian: the 4 standard deviations (D = 4, > 0)
+    ee_achieved (T, 7)   float32   ManiSkill: the TCP pose (x, y, z, qw, qx, qy, qz, base
+                                   frame) before each control step of the evaluation's
+                                   first episode; T = 0 elsewhere
+    ee_target   (T', 7)  float32   the pose each of those steps commanded (T' = T,
+                                   next_best_pose mode) or none (T' = 0)
 """
 
 from __future__ import annotations
@@ -431,6 +436,8 @@ class MetricsReport:
 PROBE_UNIT_TOLERANCE = 1e-4
 #: Dispersion sizes by head family.
 PROBE_DISPERSIONS = {"bingham": 3, "gaussian": 4}
+#: A probe's arrays, in their order on the wire.
+PROBE_ARRAYS = ("samples", "mode", "target", "dispersion", "ee_achieved", "ee_target")
 
 
 @dataclass(frozen=True)
@@ -452,6 +459,8 @@ class PolicyProbe:
     mode: np.ndarray
     target: np.ndarray
     dispersion: np.ndarray
+    ee_achieved: np.ndarray = field(default_factory=lambda: np.zeros((0, 7), np.float32))
+    ee_target: np.ndarray = field(default_factory=lambda: np.zeros((0, 7), np.float32))
 
     def __post_init__(self) -> None:
         self.validate()
@@ -465,13 +474,16 @@ class PolicyProbe:
         _check_int(owner, "incarnation", self.incarnation, 0)
         if self.head not in PROBE_DISPERSIONS:
             raise ValueError(f"{owner}.head must be 'bingham' or 'gaussian', got {self.head!r}")
-        for name in ("samples", "target"):
+        for name in ("samples", "target", "ee_achieved", "ee_target"):
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.ndim != 2:
                 raise ValueError(f"{owner}.{name} must be a 2-D numpy array")
         s, k = self.samples.shape[0], self.target.shape[0]
         if s < 1 or k > 1:
             raise ValueError(f"{owner} needs >= 1 sample and at most 1 target, got {s} and {k}")
+        t, t_target = self.ee_achieved.shape[0], self.ee_target.shape[0]
+        if t_target not in (0, t):
+            raise ValueError(f"{owner}.ee_target has {t_target} poses, ee_achieved {t}")
         d = PROBE_DISPERSIONS[self.head]
         _check_arrays(
             owner,
@@ -481,13 +493,15 @@ class PolicyProbe:
                 "mode": ((4,), np.float32),
                 "target": ((k, 4), np.float32),
                 "dispersion": ((d,), np.float32),
+                "ee_achieved": ((t, 7), np.float32),
+                "ee_target": ((t_target, 7), np.float32),
             },
         )
-        for name in ("samples", "mode", "target", "dispersion"):
+        for name in PROBE_ARRAYS:
             if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"{owner}.{name} holds NaN or inf")
-        for name in ("samples", "mode", "target"):
-            norm = np.linalg.norm(getattr(self, name).astype(np.float64), axis=-1)
+        for name, q in self.quaternions().items():
+            norm = np.linalg.norm(q.astype(np.float64), axis=-1)
             if norm.size and np.abs(norm - 1).max() > PROBE_UNIT_TOLERANCE:
                 raise ValueError(f"{owner}.{name} holds quaternions that are not unit")
         z = self.dispersion
@@ -509,7 +523,17 @@ class PolicyProbe:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The array part, in a fixed order."""
-        return {name: getattr(self, name) for name in ("samples", "mode", "target", "dispersion")}
+        return {name: getattr(self, name) for name in PROBE_ARRAYS}
+
+    def quaternions(self) -> dict[str, np.ndarray]:
+        """Every array of quaternions, which must be unit, by name."""
+        return {
+            "samples": self.samples,
+            "mode": self.mode,
+            "target": self.target,
+            "ee_achieved": self.ee_achieved[:, 3:],
+            "ee_target": self.ee_target[:, 3:],
+        }
 
 
 def to_flat(state_dict: Mapping[str, Tensor], version: int, incarnation: int = 0) -> Weights:

@@ -10,7 +10,12 @@ close in on the target is watching the policy learn.
 - **Wahba:** the probe observation is a problem drawn from its own seed
   (``SeedSequence([seed, PROBE_STREAM])``); its ``q*`` is the target.
 - **ManiSkill:** the first observation of the evaluation episodes (episode 0
-  of the evaluation env, always the same); no target rotation.
+  of the evaluation env, always the same); no target rotation. An
+  :class:`EvalTrace` reads it during the evaluation, together with the TCP
+  pose before each control step of that first episode and, in
+  ``next_best_pose`` mode, the pose each step commanded (the mode action's
+  translation, clipped to the workspace, and its unit quaternion). Delta
+  actions command no absolute pose, so their probes carry achieved poses only.
 
 The rotation part of an action is ``action[0:4]`` on Wahba and the pose
 layout's quaternion ``action[3:7]`` elsewhere. Samples come from the
@@ -34,7 +39,7 @@ from services.actor import EnvGroup, wahba_points
 from services.config import RunConfig
 from services.messages import PolicyProbe
 
-__all__ = ["PROBE_STREAM", "Prober", "rotation_slot"]
+__all__ = ["PROBE_STREAM", "EvalTrace", "Prober", "rotation_slot"]
 
 #: Tag of the probe's random streams in ``SeedSequence([seed, PROBE_STREAM])``.
 PROBE_STREAM = 0x5052_4F42
@@ -50,44 +55,81 @@ def _seed(config: RunConfig, part: int) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1, np.uint32)[0])
 
 
+class EvalTrace:
+    """``run_episodes``' ``on_step`` observer: the first observation of an evaluation, and
+    (ManiSkill) the poses of env 0's first episode (module doc)."""
+
+    def __init__(self) -> None:
+        self.first_obs: np.ndarray | None = None
+        self.achieved: list[np.ndarray] = []
+        self.target: list[np.ndarray] = []
+
+    def __call__(self, group: EnvGroup, action: np.ndarray) -> None:
+        if self.first_obs is None:
+            self.first_obs = group.obs[:1].copy()
+        env = group.envs[0]
+        if group.batched or group.episode[0] != 0 or not hasattr(env, "tcp_pose_at_base"):
+            return
+        position, q = env.tcp_pose_at_base()
+        self.achieved.append(np.array([*position, *q], dtype=np.float32))
+        if env.action_mode == "next_best_pose":
+            from envs.maniskill.pose_action import unit_quaternion
+
+            a = np.asarray(action[0], dtype=np.float64)
+            box = env.config
+            p = np.clip(a[POSE_ACTION_LAYOUT.translation], box.workspace_low, box.workspace_high)
+            q = unit_quaternion(a[POSE_ACTION_LAYOUT.quaternion])
+            self.target.append(np.array([*p, *q], dtype=np.float32))
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(achieved (T, 7), target (T or 0, 7))`` float32."""
+        return _stack(self.achieved), _stack(self.target)
+
+
+def _stack(rows: list[np.ndarray]) -> np.ndarray:
+    return np.stack(rows) if rows else np.zeros((0, 7), dtype=np.float32)
+
+
 class Prober:
     """Probes a policy of the run ``config`` at the run's probe observation (module doc).
 
     Args:
         config: the run config; ``dashboard.probe_samples`` samples per probe.
-        eval_group: the evaluation envs, whose first observation is the probe
-            observation outside Wahba (read once, on the first probe).
     """
 
-    def __init__(self, config: RunConfig, eval_group: EnvGroup | None = None) -> None:
+    def __init__(self, config: RunConfig) -> None:
         self.config = config
         self.n_samples = config.dashboard.probe_samples
         self.slot = rotation_slot(config)
         self.generator = torch.Generator().manual_seed(_seed(config, 1))
-        self._eval_group = eval_group
-        self._obs: np.ndarray | None = None
+        self.obs: np.ndarray | None = None
         self.target = np.zeros((0, 4), dtype=np.float32)
         if config.env.name == WAHBA:
             problem = sample_problems(config.env.wahba, wahba_streams(_seed(config, 0)), 1)
-            self._obs = wahba_points(problem.obs)
+            self.obs = wahba_points(problem.obs)
             self.target = problem.q_true.astype(np.float32)
 
-    def observation(self) -> np.ndarray:
-        """The probe observation, ``(1, *obs_shape)`` float32, as actors send observations."""
-        if self._obs is None:
-            if self._eval_group is None:
-                raise ValueError("a ManiSkill probe needs the evaluation envs")
-            self._eval_group.restart([0] * len(self._eval_group.envs))
-            self._obs = self._eval_group.obs[:1].copy()
-        return self._obs
-
     @torch.no_grad()
-    def probe(self, policy: nn.Module, step: int, version: int, incarnation: int) -> PolicyProbe:
+    def probe(
+        self,
+        policy: nn.Module,
+        step: int,
+        version: int,
+        incarnation: int,
+        trace: EvalTrace | None = None,
+    ) -> PolicyProbe:
         """``n_samples`` rotations of ``policy`` at the probe observation, with its mode and
-        dispersions; raises ValueError for a head whose rotation part is neither a Bingham
-        nor a Gaussian."""
+        dispersions, and ``trace``'s poses (an evaluation's; outside Wahba its first
+        observation is the probe observation, kept from the first). Raises ValueError
+        without a probe observation, or for a head whose rotation part is neither a
+        Bingham nor a Gaussian."""
+        if self.obs is None and trace is not None:
+            self.obs = trace.first_obs
+        if self.obs is None:
+            raise ValueError("outside Wahba the probe observation comes from an EvalTrace")
+        achieved, commanded = trace.poses() if trace is not None else (_stack([]), _stack([]))
         device = next(policy.parameters()).device
-        obs = torch.from_numpy(self.observation()).to(device)
+        obs = torch.from_numpy(self.obs).to(device)
         out = policy(obs)
         params = (out[0] if isinstance(out, tuple) else out).detach().cpu()
         head = policy.head
@@ -108,6 +150,8 @@ class Prober:
             mode=mode.numpy(),
             target=self.target,
             dispersion=dispersion,
+            ee_achieved=achieved.astype(np.float32),
+            ee_target=commanded.astype(np.float32),
         )
 
 

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from envs import WAHBA
 from services.actor_service import ActorService
 from services.checkpoint import capture_rng_states, restore_rng_states
 from services.config import RunConfig
@@ -129,7 +130,8 @@ def train(
     dashboard = None
     dashboard_transport = InProcessTransport(config.run_id, hub)
     if outputs is not None:
-        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo))
+        maniskill = config.env.name != WAHBA
+        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo, maniskill))
         DashboardService(dashboard, dashboard_transport)
     start = time.perf_counter()
     bar = tqdm(

@@ -52,6 +52,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from services.messages import (
+    PROBE_ARRAYS,
     PROBE_DISPERSIONS,
     PROBE_UNIT_TOLERANCE,
     SCHEMA_VERSION,
@@ -724,9 +725,6 @@ def decode_metrics(
     return _build(MetricsReport, source=h.source, step=h.step, wall_time=h.wall_time, values=values)
 
 
-_PROBE_NAMES = ("samples", "mode", "target", "dispersion")
-
-
 def decode_probe(
     data: bytes | memoryview,
     run_id: str,
@@ -736,8 +734,9 @@ def decode_probe(
     """The policy probe in ``data``; ``WireError`` naming the first problem.
 
     ``source`` as in :func:`decode_metrics`. At least one sample, at most one
-    target, finite unit quaternions, and the head's dispersions (Bingham: 3
-    ascending values <= 0; Gaussian: 4 positive ones).
+    target, as many commanded poses as achieved ones or none, finite values,
+    unit quaternions, and the head's dispersions (Bingham: 3 ascending values
+    <= 0; Gaussian: 4 positive ones).
     """
     view, hlen, start = _open(data, Kind.PROBE, limits)
     h: _ProbeHeader = _parse(_ProbeHeader, view, hlen)
@@ -748,24 +747,36 @@ def decode_probe(
     _check_counter("incarnation", h.incarnation, 0)
     if h.head not in PROBE_DISPERSIONS:
         raise WireError(Reason.BAD_VALUE, f"head must be 'bingham' or 'gaussian', got {h.head!r}")
-    entries = _entries(h, _PROBE_NAMES)
+    entries = _entries(h, PROBE_ARRAYS)
     s, k = entries["samples"].shape, entries["target"].shape
     if len(s) != 2 or s[0] < 1 or len(k) != 2 or k[0] > 1:
         raise WireError(
             Reason.BAD_SHAPE,
             f"'samples' must be (S >= 1, 4) and 'target' (0 or 1, 4), got {s} and {k}",
         )
+    t, t_target = entries["ee_achieved"].shape, entries["ee_target"].shape
+    if len(t) != 2 or len(t_target) != 2 or t_target[0] not in (0, t[0]):
+        raise WireError(
+            Reason.BAD_SHAPE,
+            f"'ee_achieved' must be (T, 7) and 'ee_target' (T or 0, 7), got {t} and {t_target}",
+        )
     expect = {
         "samples": ("float32", (s[0], 4)),
         "mode": ("float32", (4,)),
         "target": ("float32", (k[0], 4)),
         "dispersion": ("float32", (PROBE_DISPERSIONS[h.head],)),
+        "ee_achieved": ("float32", (t[0], 7)),
+        "ee_target": ("float32", (t_target[0], 7)),
     }
     a = _arrays(view, hlen, start, h, expect)
-    for name in _PROBE_NAMES:
+    for name in PROBE_ARRAYS:
         _finite(name, a[name])
-    for name in ("samples", "mode", "target"):
-        q = a[name].astype(np.float64)
+    quaternions = {
+        "samples": a["samples"], "mode": a["mode"], "target": a["target"],
+        "ee_achieved": a["ee_achieved"][:, 3:], "ee_target": a["ee_target"][:, 3:],
+    }  # fmt: skip
+    for name, q in quaternions.items():
+        q = q.astype(np.float64)
         if q.size and np.abs(np.linalg.norm(q, axis=-1) - 1).max() > PROBE_UNIT_TOLERANCE:
             raise WireError(
                 Reason.NOT_UNIT_QUATERNION, f"array {name!r} holds quaternions that are not unit"

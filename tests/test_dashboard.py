@@ -18,6 +18,7 @@ import sys
 import time
 import urllib.parse
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -30,10 +31,10 @@ from services.dashboard import Dashboard, DashboardService, Outputs, open_record
 from services.learner import Learner  # noqa: E402
 from services.learner_service import env_spaces  # noqa: E402
 from services.messages import PolicyProbe  # noqa: E402
-from services.probe import Prober  # noqa: E402
+from services.probe import EvalTrace, Prober  # noqa: E402
 from services.train import train  # noqa: E402
 from services.transport import InProcessHub, InProcessTransport  # noqa: E402
-from services.wire import Reason, WireError, decode_probe, encode_metrics, encode_probe  # noqa: E402
+from services.wire import Reason, WireError, decode_probe, encode_probe  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"
@@ -112,7 +113,7 @@ def test_probe_frames_round_trip_and_bad_ones_are_rejected_with_reasons():
     assert decode_probe(encode_probe(gaussian, "r"), "r").target.shape == (0, 4)
 
     frame = bytearray(encode_probe(probe, "r"))
-    start = len(frame) - 4 * (2 * 4 + 4 + 4 + 3)  # the samples are the first array
+    start = bytes(frame).index(probe.samples.tobytes())
     frame[start : start + 4] = np.float32(2.0).tobytes()  # |q| = 2
     with pytest.raises(WireError) as err:
         decode_probe(bytes(frame), "r")
@@ -140,6 +141,31 @@ def test_prober_samples_from_its_own_generator_and_leaves_the_global_one_alone(t
     assert first.dispersion[0] <= first.dispersion[1] <= first.dispersion[2] <= 0
 
 
+class _PoseEnv:
+    """What :class:`EvalTrace` reads of a ManiSkill pose env: the TCP pose, the mode, the box."""
+
+    action_mode = "next_best_pose"
+    config = SimpleNamespace(workspace_low=(-0.5, -0.5, 0.0), workspace_high=(0.5, 0.5, 0.6))
+
+    def tcp_pose_at_base(self):
+        return np.array([0.1, 0.2, 0.3]), (0.0, 1.0, 0.0, 0.0)
+
+
+def test_eval_trace_keeps_the_first_episode_s_achieved_and_commanded_poses():
+    trace = EvalTrace()
+    group = SimpleNamespace(obs=np.ones((1, 5), np.float32), envs=[_PoseEnv()], batched=False,
+                            episode=[0])  # fmt: skip
+    action = np.array([[0.9, 0.0, 0.1, 0.0, 0.0, 0.0, -2.0, 1.0]], dtype=np.float32)
+    trace(group, action)
+    group.obs, group.episode = np.zeros((1, 5), np.float32), [1]  # the next episode: ignored
+    trace(group, action)
+    achieved, target = trace.poses()
+    np.testing.assert_array_equal(trace.first_obs, np.ones((1, 5)))
+    np.testing.assert_allclose(achieved, [[0.1, 0.2, 0.3, 0, 1, 0, 0]])
+    # translation clipped to the workspace; quaternion normalised with w >= 0 (here -z -> z)
+    np.testing.assert_allclose(target, [[0.5, 0.0, 0.1, 0, 0, 0, 1]])
+
+
 # ---- what a recording holds -----------------------------------------------------------
 def test_probe_is_drawn_as_rotated_axes_and_bad_frames_are_logged(tmp_path):
     path = tmp_path / "d.rrd"
@@ -147,7 +173,9 @@ def test_probe_is_drawn_as_rotated_axes_and_bad_frames_are_logged(tmp_path):
     hub = InProcessHub()
     sender = InProcessTransport("r", hub)
     DashboardService(dashboard, InProcessTransport("r", hub))
-    sender.put("probe", "learner", encode_probe(make_probe(), "r"))
+    poses = np.array([[0.1, 0, 0.2, 1, 0, 0, 0], [0.3, 0, 0.2, 0, 1, 0, 0]], dtype=np.float32)
+    probe = make_probe(ee_achieved=poses, ee_target=poses[::-1].copy())
+    sender.put("probe", "learner", encode_probe(probe, "r"))
     sender.put("metrics", "learner", b"not a frame at all")
     sender.declare_alive("actor", "actor7")
     sender.close()
@@ -161,6 +189,13 @@ def test_probe_is_drawn_as_rotated_axes_and_bad_frames_are_logged(tmp_path):
     np.testing.assert_allclose(mode, [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-6)
     assert series(rows["angle_error_deg/probe_mode"]) == {64: pytest.approx(90, abs=1e-3)}
     assert series(rows["dispersion/z1"]) == {64: -30.0}
+    achieved = sorted(rows["ee/achieved"], key=lambda r: r["eval_step"])
+    assert [r["eval_step"] for r in achieved] == [0, 1] and achieved[0]["step"] == 64
+    np.testing.assert_allclose(achieved[1]["Transform3D:translation"], [[0.3, 0, 0.2]], atol=1e-6)
+    # (w, x, y, z) = (0, 1, 0, 0) goes to rerun as (x, y, z, w)
+    np.testing.assert_allclose(achieved[1]["Transform3D:quaternion"], [[1, 0, 0, 0]])
+    target_path = np.array(rows["ee/target_path"][0]["LineStrips3D:strips"][0])
+    np.testing.assert_allclose(target_path, poses[::-1, :3], atol=1e-6)
     log = texts(rows["log"])
     assert any("rejected a frame on metrics/learner: bad_magic" in t for t in log), log
     assert "actor actor7 joined" in log and "actor actor7 left" in log
