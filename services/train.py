@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import random
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -49,9 +49,11 @@ from envs import WAHBA
 from services.actor_service import ActorService
 from services.checkpoint import capture_rng_states, restore_rng_states
 from services.config import RunConfig
-from services.dashboard import Dashboard, DashboardService, Outputs, open_recording
 from services.learner_service import LearnerService
 from services.transport import InProcessHub, InProcessTransport
+
+if TYPE_CHECKING:
+    from services.dashboard import Outputs
 
 __all__ = ["dashboard_outputs", "train"]
 
@@ -76,6 +78,8 @@ def dashboard_outputs(
 ) -> Outputs | None:
     """Where ``bpp train``'s dashboard goes: the run's recording (unless ``dashboard.record``
     is off) and ``serve``'s server; None for neither."""
+    from services.dashboard import Outputs  # rerun, imported only where a dashboard is wanted
+
     save = None
     if config.dashboard.record:
         name = "dashboard.rrd" if incarnation == 0 else f"dashboard-{incarnation}.rrd"
@@ -130,6 +134,8 @@ def train(
     dashboard = None
     dashboard_transport = InProcessTransport(config.run_id, hub)
     if outputs is not None:
+        from services.dashboard import Dashboard, DashboardService, open_recording
+
         maniskill = config.env.name != WAHBA
         dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo, maniskill))
         DashboardService(dashboard, dashboard_transport)

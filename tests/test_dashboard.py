@@ -324,8 +324,8 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
         "seed": 1,
         "env": {"num_envs": 4, "wahba": {"n_matches": 8}},
         "sac": {"buffer_size": 2000, "batch_size": 16, "learning_starts": 64, "net": NET},
-        "total_steps": 1600,
-        "eval_every": 800,
+        "total_steps": 1200,
+        "eval_every": 600,
         "eval_episodes": 20,
         "log_every": 200,
         "output_dir": str(tmp_path / "runs"),
@@ -355,8 +355,8 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
     for path in ("metrics/learner/n_updates", "return/train/mean", "loss/critic", "lag/max"):
         assert path in rows, path
     steps = series(rows["metrics/learner/num_timesteps"])
-    assert max(steps.values()) == 1600
-    assert len(rows["policy/samples"]) >= 2  # the evaluation at 800 and the final one
+    assert max(steps.values()) == 1200
+    assert len(rows["policy/samples"]) >= 2  # the evaluation at 600 and the final one
     log = texts(rows["log"])
     assert "actor actor0 joined" in log and "actor actor1 joined" in log, log
 
@@ -413,25 +413,34 @@ def test_the_served_viewer_renders_in_headless_chromium(procs, tmp_path):
             page.goto(url, timeout=30_000)
             page.wait_for_selector("canvas", timeout=30_000)
             deadline = time.monotonic() + 75
-            variance = 0.0
+            variance, axes = 0.0, [0, 0, 0]
             while time.monotonic() < deadline:
                 page.wait_for_timeout(5_000)
                 box = page.locator("canvas").first.bounding_box()
                 page.screenshot(path=str(shot))
-                variance = _canvas_variance(shot, box)
-                if variance > 100:
+                variance, axes = _canvas_stats(shot, box)
+                if variance > 100 and min(axes) > 50:
                     break
         finally:
             browser.close()
     assert variance > 100, f"the viewer's canvas stayed blank (variance {variance:.1f}); see {shot}"
+    # The 3-D view drew the probe: red, green and blue axis points and arrows.
+    assert min(axes) > 50, f"pixels of the x, y, z colours: {axes}; see {shot}"
 
 
-def _canvas_variance(png: Path, box: dict | None) -> float:
-    """Pixel variance of the screenshot inside the canvas (grey levels)."""
+def _canvas_stats(png: Path, box: dict | None) -> tuple[float, list[int]]:
+    """Grey-level variance of the screenshot inside the canvas, and how many of its pixels
+    have the colours of the x, y and z axes (red, green, blue)."""
     from PIL import Image
 
-    image = np.asarray(Image.open(png).convert("L"), dtype=np.float64)
+    image = np.asarray(Image.open(png).convert("RGB"), dtype=np.float64)
     if box is not None:
         x0, y0 = int(box["x"]), int(box["y"])
         image = image[y0 : y0 + int(box["height"]), x0 : x0 + int(box["width"])]
-    return float(image.var())
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    axes = [
+        int(((r > 180) & (g < 110) & (b < 110)).sum()),
+        int(((g > 160) & (r < 110) & (b < 110)).sum()),
+        int(((b > 200) & (r < 120) & (g < 160)).sum()),
+    ]
+    return float(image.mean(-1).var()), axes

@@ -547,4 +547,4 @@ def test_random_byte_flips_raise_only_wire_errors(kind):
 
 
 def test_kind_codes_are_distinct_and_stable():
-    assert [k.value for k in Kind] == [1, 2, 3, 4]
+    assert [k.value for k in Kind] == [1, 2, 3, 4, 5]
