@@ -114,8 +114,14 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
 def _run_train(args: argparse.Namespace) -> int:
     from services.train import train
 
-    serve = _serve_outputs(args) if args.serve else None
-    summary = train(_load(args), resume=args.resume, overwrite=args.overwrite, serve=serve)
+    config = _load(args)
+    serve = None
+    if args.serve:
+        from services.dashboard import viewer_url
+
+        serve = _serve_outputs(args)
+        print(f"dashboard: {viewer_url(serve)}", flush=True)
+    summary = train(config, resume=args.resume, overwrite=args.overwrite, serve=serve)
     print(
         f"done: {summary['steps']} env steps, weights version {summary['version']}, "
         f"{summary['wall_s']:.1f} s; train episode_return_mean "

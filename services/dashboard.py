@@ -31,6 +31,7 @@ import logging
 import math
 import threading
 import time
+import urllib.parse
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +55,7 @@ __all__ = [
     "Outputs",
     "blueprint",
     "open_recording",
+    "viewer_url",
 ]
 
 _log = logging.getLogger(__name__)
@@ -183,10 +185,14 @@ def open_recording(
     rec.set_sinks(*sinks, default_blueprint=blueprint(algo, maniskill))
     if server is not None:
         rr.serve_web_viewer(web_port=outputs.web_port, open_browser=False, connect_to=server.uri)
-        _log.info(
-            "dashboard: web viewer at http://127.0.0.1:%d (gRPC %s)", outputs.web_port, server.uri
-        )
+        _log.info("dashboard: web viewer at %s", viewer_url(outputs))
     return rec
+
+
+def viewer_url(outputs: Outputs, host: str = "127.0.0.1") -> str:
+    """The address of the served web viewer, already pointed at the gRPC server."""
+    grpc = urllib.parse.quote(f"rerun+http://{host}:{outputs.grpc_port}/proxy", safe="")
+    return f"http://{host}:{outputs.web_port}/?url={grpc}"
 
 
 def _great_circles(n: int = 96) -> list[np.ndarray]:

@@ -40,8 +40,9 @@ actors follow a restarted learner whose version counter went back.
 published on ``bpp/<run>/metrics/learner``: every ``learner.metrics_every_s``,
 with each ``train`` record (the same values), and after each evaluation of
 its own (the record's fields prefixed ``eval/``) and after each checkpoint
-(``checkpoint/step``, ``checkpoint/version``); with each evaluation goes
-the policy probe (:mod:`services.probe`) on ``bpp/<run>/probe/learner``.
+(``checkpoint/step``, ``checkpoint/version``). With each evaluation goes
+the policy probe (:mod:`services.probe`) on ``bpp/<run>/probe/learner``,
+also every ``eval_every`` steps when an evaluation actor evaluates instead.
 """
 
 from __future__ import annotations
@@ -490,17 +491,28 @@ class LearnerService:
         """Evaluate the current policy in-process and log an ``eval`` record."""
         if self._eval_group is None:
             self._eval_group = build_eval_group(self.config)
-        if self._prober is None:
-            self._prober = Prober(self.config)
         policy, version = self.learner.algo.policy, self.learner.version
         trace = EvalTrace()
         result = evaluate(policy, self._eval_group, self.config.eval_episodes, on_step=trace)
-        probe = self._prober.probe(policy, self.steps, version, self.incarnation, trace)
         self._log_eval(result, version, "learner")
         values = {f"eval/{k}": v for k, v in result.items()}
         self.publish_metrics({**values, "eval/version": float(version)})
-        self.transport.put("probe", "learner", encode_probe(probe, self.config.run_id))
+        self.publish_probe(trace)
         return result
+
+    def publish_probe(self, trace: EvalTrace | None = None) -> bool:
+        """Publish the policy probe (:mod:`services.probe`) of the current weights, with an
+        evaluation's ``trace``; False where there is no probe observation yet (outside
+        Wahba, before the learner's first evaluation)."""
+        if self._prober is None:
+            self._prober = Prober(self.config)
+        if self._prober.obs is None and (trace is None or trace.first_obs is None):
+            return False
+        probe = self._prober.probe(
+            self.learner.algo.policy, self.steps, self.learner.version, self.incarnation, trace
+        )
+        self.transport.put("probe", "learner", encode_probe(probe, self.config.run_id))
+        return True
 
     def _log_eval(self, result: dict[str, float], version: int, source: str) -> None:
         self.last_eval = result
@@ -544,8 +556,11 @@ class LearnerService:
         if _crossed(before, now, cfg.log_every):
             self.log_train()
         self._log_remote_evals()
-        if cfg.learner.evaluate and _crossed(before, now, cfg.eval_every):
-            self.evaluate()
+        if _crossed(before, now, cfg.eval_every):
+            if cfg.learner.evaluate:
+                self.evaluate()
+            else:  # an evaluation actor evaluates; the dashboard still gets the probe
+                self.publish_probe()
         if time.monotonic() - self._last_acks >= cfg.learner.acks_every_s:
             self._last_acks = time.monotonic()
             self.publish_acks()

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 import urllib.parse
+import urllib.request
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -258,6 +259,15 @@ def test_the_recording_switch_and_determinism(tmp_path):
     assert records(on.run_dir) == records(off.run_dir)
 
 
+def test_the_learner_probes_on_schedule_when_an_eval_actor_evaluates(tmp_path):
+    config = tiny(tmp_path, total_steps=64, learner={"evaluate": False})
+    train(config)
+    rows = read_rrd(config.run_dir / "dashboard.rrd")
+    records = [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["kind"] == "eval"] == [64]  # the final one only
+    assert {r["step"] for r in rows["policy/samples"]} == {32, 64}
+
+
 # ---- processes ------------------------------------------------------------------------
 class Procs:
     """Processes started by a test, each in its own process group; all ended at exit."""
@@ -336,11 +346,19 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
     }
     config.write_text(json.dumps(data))
     rrd = tmp_path / "live.rrd"
-    # The dashboard first: it waits for the router that bpp launch starts.
-    procs.start("dashboard", "dashboard", "--run", "live", "--config", str(config),
-                "--save", str(rrd))  # fmt: skip
+    from conftest import pick_free_port
+
+    grpc_port, web_port = pick_free_port(), pick_free_port()
+    # The dashboard first, serving and saving as compose runs it: it waits for the router
+    # that bpp launch starts.
+    procs.start("dashboard", "dashboard", "--run", "live", "--config", str(config), "--serve",
+                "--grpc-port", str(grpc_port), "--web-port", str(web_port), "--bind-ip",
+                "127.0.0.1", "--save", str(rrd))  # fmt: skip
     launch = procs.start("launch", "launch", "--config", str(config), "--actors", "2",
                          "--router", endpoint)  # fmt: skip
+    wait_for(lambda: "web viewer at" in procs.log("dashboard"), 60, "the web viewer")
+    with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as page:
+        assert page.status == 200 and b"rerun" in page.read().lower()
     try:
         launch.wait(90)
     except subprocess.TimeoutExpired:
