@@ -98,8 +98,9 @@ services:
 
   dashboard:
     <<: *bpp
-    # The live viewer: open http://localhost:9090 (the web viewer, which reads the gRPC
-    # server on 9876); the same data is recorded to the runs volume for `rerun FILE.rrd`.
+    # The live viewer: open http://localhost:9090/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A9876%2Fproxy
+    # (the web viewer on 9090 reads the gRPC server on 9876); the same data is recorded on
+    # the runs volume, for `rerun dashboard-live.rrd` later.
     command:
       - dashboard
       - --run

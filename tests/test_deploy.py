@@ -33,7 +33,7 @@ from typing import Any
 import pytest
 import yaml
 
-from services.cli import COMMANDS, _checkpoint_exists, _parser, index_from_hostname
+from services.cli import _checkpoint_exists, _parser, index_from_hostname
 from services.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -343,6 +343,14 @@ TEST_CONFIG = {
 }
 
 
+def rrd_entities(path: Path) -> set[str]:
+    """The entity paths (no leading slash) of a rerun recording, read by rerun's reader."""
+    import rerun as rr
+
+    chunks = rr.chunk.RrdReader(str(path)).stream().to_chunks()
+    return {str(chunk.entity_path).lstrip("/") for chunk in chunks}
+
+
 def metrics(run_dir: Path) -> list[dict[str, Any]]:
     path = run_dir / "metrics.jsonl"
     if not path.exists():
@@ -365,14 +373,12 @@ def test_compose_file_runs_trains_checks_health_resumes_and_stops_cleanly(tmp_pa
     compose = Compose(tmp_path, variables, scale={"actor": 2})
     assert compose.services["actor"]["deploy"]["replicas"] == 2  # the documented default
     assert compose.services["actor"]["restart"] == "on-failure"
-    with_dashboard = "dashboard" in COMMANDS
     run_dir = compose.volumes["runs"] / run_id
     try:
         compose.up("router")
         compose.up("learner")
         actors = compose.up("actor")
-        if with_dashboard:
-            compose.up("dashboard")
+        compose.up("dashboard")
 
         def trained() -> dict[str, Any] | None:
             for name, proc in compose.procs.items():
@@ -401,13 +407,15 @@ def test_compose_file_runs_trains_checks_health_resumes_and_stops_cleanly(tmp_pa
             assert healthy[actor] == f"healthy: actor{index} is alive"
 
         # docker compose stop learner actor dashboard: each exits 0 within its grace.
-        for name in ("dashboard", "actor", "learner") if with_dashboard else ("actor", "learner"):
+        for name in ("dashboard", "actor", "learner"):
             statuses = compose.stop(name)
             assert set(statuses.values()) == {0}, (name, statuses)
         assert (run_dir / "checkpoints" / "latest").is_file()  # SIGTERM checkpointed
         steps = max(r["step"] for r in metrics(run_dir))
-        if with_dashboard:
-            assert (run_dir / "dashboard-live.rrd").stat().st_size > 0
+        # The dashboard recorded the learner's and both actors' metrics.
+        entities = rrd_entities(run_dir / "dashboard-live.rrd")
+        assert "metrics/learner/n_updates" in entities
+        assert {f"throughput/produced/actor{i}" for i in indices} <= entities
 
         # A restarted learner container resumes (incarnation 1) from the volume.
         compose.up("learner")
@@ -497,19 +505,16 @@ def test_compose_files_validate_against_the_compose_specification(tmp_path):
 
 def test_compose_commands_are_valid_bpp_commands(monkeypatch):
     """Every service's command and healthcheck parses with the bpp CLI, in the service's
-    environment (the dashboard's once `bpp dashboard` exists)."""
+    environment."""
     spec = load_compose({})
     assert set(spec["services"]) == {"router", "learner", "actor", "dashboard"}
-    for name, service in spec["services"].items():
+    for service in spec["services"].values():
         for key, value in service["environment"].items():
             monkeypatch.setenv(key, value)
         commands = [service["command"], service["healthcheck"]["test"][2:]]
         assert service["healthcheck"]["test"][:2] == ["CMD", "bpp"]
         for command in commands:
-            if command[0] in COMMANDS:
-                _parser().parse_args(command)
-            else:
-                assert command[0] == "dashboard", f"{name}: unknown command {command}"
+            _parser().parse_args(command)
 
 
 # ---- Kubernetes -----------------------------------------------------------------------------
@@ -585,12 +590,9 @@ def test_kubernetes_run_config_commands_resources_and_probes(monkeypatch):
         probe = container["livenessProbe"]["exec"]["command"]
         assert probe[:2] == ["bpp", "health"]
         for command in (container["args"], probe[1:]):
-            if command[0] in COMMANDS:
-                args = _parser().parse_args(command)
-                if command[0] == "health":
-                    assert args.role in container["name"]
-            else:
-                assert command[0] == "dashboard"
+            args = _parser().parse_args(command)
+            if command[0] == "health":
+                assert args.role == container["name"]
     actor = documents["Deployment", "bpp-actor"]["spec"]["template"]["spec"]["containers"][0]
     assert actor["resources"]["requests"]["cpu"] == actor["resources"]["limits"]["cpu"] == "1"
     assert actor["args"] == ["actor", "--index", "hostname"]

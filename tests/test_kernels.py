@@ -44,16 +44,23 @@ def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatc
 
 
 PREBUILT = r"""
-import sys, warnings
+import os, warnings
 from bpp import kernels
 warnings.simplefilter("ignore")
-print(kernels.load.__wrapped__("kent"))
+os.environ["CXX"] = "/nonexistent/c++"
+print(kernels.load.__wrapped__("kent"))  # no compiler: the built library alone
+del os.environ["CXX"]
+print(kernels.load.__wrapped__("kent"))  # a compiler, and another process's build lock
 """
 
 
-def test_a_prebuilt_kernel_loads_without_a_compiler_only_if_its_stamp_matches(tmp_path):
+def test_a_built_kernel_loads_without_compiler_or_lock_only_if_its_stamp_matches(
+    tmp_path, monkeypatch
+):
     """As in the runtime image: no compiler, the library and its stamp under
-    TORCH_EXTENSIONS_DIR. A stamp of other sources, flags or torch is never loaded."""
+    TORCH_EXTENSIONS_DIR. A stamp of other sources, flags or torch is never loaded. With a
+    compiler, a build lock held by another process does not hold up a built kernel (torch's
+    builder would wait on it)."""
     import os
     import shutil
     import subprocess
@@ -70,24 +77,21 @@ def test_a_prebuilt_kernel_loads_without_a_compiler_only_if_its_stamp_matches(tm
     prebuilt.mkdir()
     for suffix in (".so", ".stamp"):
         shutil.copy(built / f"{extension}{suffix}", prebuilt / f"{extension}{suffix}")
-    env = {
-        **os.environ,
-        "CXX": "/nonexistent/c++",
-        "TORCH_EXTENSIONS_DIR": str(tmp_path),
-        "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
-    }
-    env.pop("BPP_NATIVE", None)
-
-    def loads() -> str:
-        out = subprocess.run(
-            [sys.executable, "-c", PREBUILT], env=env, capture_output=True, text=True, timeout=120
-        )
-        assert out.returncode == 0, out.stderr
-        return out.stdout.strip()
-
     stamp = prebuilt / f"{extension}.stamp"
     good = stamp.read_text()
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.delenv("BPP_NATIVE", raising=False)
     stamp.write_text(good.replace("torch ", "torch 0.0.0-other-"))
-    assert loads() == "False"
+    with pytest.warns(RuntimeWarning, match="no built library"):
+        assert kernels.load.__wrapped__("kent") is False
+
     stamp.write_text(good)
-    assert loads() == "True"
+    (prebuilt / "lock").touch()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run(
+        [sys.executable, "-c", PREBUILT], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "True"]

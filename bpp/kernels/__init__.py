@@ -16,12 +16,14 @@ C++ compiler and ninja (a dependency of the package). Where it fails,
 path, which computes the same quantities (the tests compare the two).
 Setting ``BPP_NATIVE=0`` skips the kernels.
 
-**Prebuilt kernels.** Each build leaves a stamp beside its library: the SHA-256
-of the source, the compiler flags and the torch version. Where no compiler is
-on PATH (a runtime image, deploy/Dockerfile), :func:`load` loads the library
-under ``TORCH_EXTENSIONS_DIR`` whose stamp matches, read-only, and otherwise
-falls back as above; a library built from other sources, flags or torch is
-never loaded.
+**Built kernels are loaded directly.** Each build leaves a stamp beside its
+library: the SHA-256 of the source, the compiler flags and the torch version.
+:func:`load` loads a library whose stamp matches without torch's builder, so
+with no compiler (a runtime image, deploy/Dockerfile, which builds them into
+``TORCH_EXTENSIONS_DIR`` ahead) and without the builder's lock, which processes
+starting together would otherwise queue on (and a killed build would leave
+behind). A library built from other sources, flags or torch is never loaded;
+the kernel is built again (or, with no compiler, the pure-torch path is used).
 """
 
 from __future__ import annotations
@@ -143,11 +145,12 @@ def _stamp(name: str, cflags: list[str]) -> str:
 
 
 def _load_prebuilt(extension: str, stamp: str) -> bool:
-    """Load ``<TORCH_EXTENSIONS_DIR>/<extension>/<extension>.so`` if its stamp is ``stamp``."""
-    root = os.environ.get("TORCH_EXTENSIONS_DIR")
-    if not root:
-        return False
-    library = pathlib.Path(root) / extension / f"{extension}.so"
+    """Load the built library of ``extension`` if its stamp is ``stamp``; False if none is."""
+    from torch.utils import cpp_extension
+
+    # torch's own choice of directory: TORCH_EXTENSIONS_DIR/<extension>, else its user cache.
+    library = pathlib.Path(cpp_extension._get_build_directory(extension, verbose=False))
+    library = library / f"{extension}.so"
     try:
         if library.with_suffix(".stamp").read_text() != stamp:
             return False
@@ -161,21 +164,27 @@ def _load_prebuilt(extension: str, stamp: str) -> bool:
 
 @functools.cache
 def load(name: str) -> bool:
-    """Build (or reuse) and load the kernel ``bpp/kernels/<name>.cpp``; False if unavailable."""
+    """Load the kernel ``bpp/kernels/<name>.cpp``, built now if no build of these sources,
+    flags and torch is there; False if unavailable.
+
+    A library with a matching stamp is loaded directly: no compiler, no build lock, so the
+    processes of a service that start together never wait on each other's build.
+    """
     if os.environ.get("BPP_NATIVE", "1") == "0":
         return False
     suffix, arch = _arch_flags()
     extension, cflags = f"bpp_{name}{suffix}", ["-O3", *arch]
+    stamp = _stamp(name, cflags)
+    try:
+        if _load_prebuilt(extension, stamp):
+            _log.debug("loaded the built C++ kernel %s", name)
+            return True
+    except Exception as err:  # a damaged library: the torch path is still right
+        _warn_unavailable(name, f"the built library failed to load: {err}")
+        return False
     compiler = os.environ.get("CXX", "c++")
     if shutil.which(compiler) is None:
-        try:
-            if _load_prebuilt(extension, _stamp(name, cflags)):
-                _log.debug("loaded the prebuilt C++ kernel %s", name)
-                return True
-        except Exception as err:  # a damaged library: the torch path is still right
-            _warn_unavailable(name, f"prebuilt library failed to load: {err}")
-            return False
-        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH, and no prebuilt library")
+        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH, and no built library")
         return False
     try:
         from torch.utils import cpp_extension
@@ -189,7 +198,9 @@ def load(name: str) -> bool:
                 is_python_module=False,
                 verbose=False,
             )
-        pathlib.Path(library).with_suffix(".stamp").write_text(_stamp(name, cflags))
+        written = pathlib.Path(library).with_suffix(".stamp.tmp")
+        written.write_text(stamp)
+        os.replace(written, pathlib.Path(library).with_suffix(".stamp"))
     except Exception as err:  # any build failure means "use the torch path"
         # The first compiler diagnostic says more than torch's summary line.
         lines = str(err).strip().splitlines() or [""]
