@@ -149,8 +149,11 @@ def _load_prebuilt(extension: str, stamp: str) -> bool:
     from torch.utils import cpp_extension
 
     # torch's own choice of directory: TORCH_EXTENSIONS_DIR/<extension>, else its user cache.
-    library = pathlib.Path(cpp_extension._get_build_directory(extension, verbose=False))
-    library = library / f"{extension}.so"
+    try:
+        directory = cpp_extension._get_build_directory(extension, verbose=False)
+    except OSError:  # no such build, and no right to make its directory (a read-only image)
+        return False
+    library = pathlib.Path(directory) / f"{extension}.so"
     try:
         if library.with_suffix(".stamp").read_text() != stamp:
             return False
