@@ -1,22 +1,22 @@
-# TLS, user/password authentication and access control for compose.yaml's run:
+# TLS with client certificates, user/password authentication and access control for
+# compose.yaml's run, with the Zenoh configs of deploy/zenoh/ (docs/security.md):
 #
 #   docker compose -f compose.yaml -f compose.secure.yaml up --build
 #
-# The one-shot service `secrets` makes, on the first `up` only, the run's Zenoh security
-# files (services/secure.py) in the volume `zenoh-secrets`, mounted at /secrets: a CA
-# (ca.pem; its key is not kept), the router's TLS certificate for the name `router`
-# (router.pem, router.key), a password per role (<role>.password) and the router's
-# dictionary of them (users.txt), the router's Zenoh config with the access-control list
-# (router.json5) and each role's client config (<role>.json5). Every file is mode 0600,
-# owned by the image's user. `docker compose down -v` deletes them with the run's volumes;
-# new ones are made on the next `up`.
+# The one-shot service `secrets` makes the run's credentials with the image itself
+# (python -m services.secure), on the first `up` only, into the volume `zenoh-secrets`
+# at /run/secrets/bpp: a CA, the router's certificate for the name `router` and each role's
+# client certificate, a password per role and the router's dictionary of them (every file
+# mode 0600, owned by the image's user 10001; the CA's key is not kept). So no host needs
+# Python or openssl. `docker compose down -v` deletes them with the run's volumes, and the
+# next `up` makes new ones.
 #
-# The router then listens on TLS only and admits the roles learner, actor and dashboard by
-# password; its ACL (default deny) lets actors put transitions, episodes and their metrics,
-# the learner put weights, and the dashboard only subscribe. Each service runs with its own
-# role's files. The healthchecks log in as the dashboard, the role that may only subscribe:
-# the learner's check must receive the learner's metrics, which the learner's own role
-# may only send.
+# The router then listens on TLS only and admits the roles learner, actor and dashboard,
+# each by its certificate and password; its access-control list (default deny) lets actors
+# put transitions, episodes and their own metrics, the learner put weights and its
+# metrics, and the dashboard only subscribe. Each service runs with its own role's files.
+# The healthchecks log in as the dashboard, the role that may only subscribe: the learner's
+# check must receive the learner's metrics, which the learner's own role may only send.
 
 services:
   secrets:
@@ -24,61 +24,55 @@ services:
     entrypoint: ["/bin/sh", "-c"]
     command:
       - >-
-        test -f /secrets/users.txt
-        || exec python -m services.secure /secrets --host router --run-id "$$BPP_RUN_ID"
-    environment:
-      BPP_RUN_ID: ${BPP_RUN_ID:-wahba-sac-bpp}
+        test -f /run/secrets/bpp/users.txt
+        || exec python -m services.secure /run/secrets/bpp --host router
     volumes:
-      - zenoh-secrets:/secrets
+      - zenoh-secrets:/run/secrets/bpp
     restart: "no"
 
   router:
-    command: ["router", "--listen", "tls/0.0.0.0:7447", "--zenoh-config", "/secrets/router.json5"]
-    environment:
+    command: ["router", "--listen", "tls/0.0.0.0:7447", "--zenoh-config", "/etc/bpp/zenoh/router.json5"]
+    environment: &secure-connect
       BPP_TRANSPORT__CONNECT: '["tls/router:7447"]'
-    volumes:
-      - zenoh-secrets:/secrets:ro
+    volumes: &secure-volumes
+      - ./deploy/zenoh:/etc/bpp/zenoh:ro
+      - zenoh-secrets:/run/secrets/bpp:ro
     depends_on:
       secrets:
         condition: service_completed_successfully
     healthcheck:
       test: ["CMD", "bpp", "health", "--role", "router", "--timeout", "5",
-             "--set", "transport.zenoh_config=/secrets/dashboard.json5",
-             "--set", "transport.password_file=/secrets/dashboard.password"]
+             "--set", "transport.zenoh_config=/etc/bpp/zenoh/dashboard.json5",
+             "--set", "transport.credentials_file=/run/secrets/bpp/dashboard.credentials"]
 
   learner:
     environment:
-      BPP_TRANSPORT__CONNECT: '["tls/router:7447"]'
-      BPP_TRANSPORT__ZENOH_CONFIG: /secrets/learner.json5
-      BPP_TRANSPORT__PASSWORD_FILE: /secrets/learner.password
-    volumes:
-      - zenoh-secrets:/secrets:ro
+      <<: *secure-connect
+      BPP_TRANSPORT__ZENOH_CONFIG: /etc/bpp/zenoh/learner.json5
+      BPP_TRANSPORT__CREDENTIALS_FILE: /run/secrets/bpp/learner.credentials
+    volumes: *secure-volumes
     healthcheck:
       test: ["CMD", "bpp", "health", "--role", "learner", "--timeout", "20",
-             "--set", "transport.zenoh_config=/secrets/dashboard.json5",
-             "--set", "transport.password_file=/secrets/dashboard.password"]
+             "--set", "transport.zenoh_config=/etc/bpp/zenoh/dashboard.json5",
+             "--set", "transport.credentials_file=/run/secrets/bpp/dashboard.credentials"]
 
   actor:
     environment:
-      BPP_TRANSPORT__CONNECT: '["tls/router:7447"]'
-      BPP_TRANSPORT__ZENOH_CONFIG: /secrets/actor.json5
-      BPP_TRANSPORT__PASSWORD_FILE: /secrets/actor.password
-    volumes:
-      - zenoh-secrets:/secrets:ro
+      <<: *secure-connect
+      BPP_TRANSPORT__ZENOH_CONFIG: /etc/bpp/zenoh/actor.json5
+      BPP_TRANSPORT__CREDENTIALS_FILE: /run/secrets/bpp/actor.credentials
+    volumes: *secure-volumes
     healthcheck:
       test: ["CMD", "bpp", "health", "--role", "actor", "--index", "hostname",
-             "--set", "transport.zenoh_config=/secrets/dashboard.json5",
-             "--set", "transport.password_file=/secrets/dashboard.password"]
+             "--set", "transport.zenoh_config=/etc/bpp/zenoh/dashboard.json5",
+             "--set", "transport.credentials_file=/run/secrets/bpp/dashboard.credentials"]
 
   dashboard:
     environment:
-      BPP_TRANSPORT__CONNECT: '["tls/router:7447"]'
-      BPP_TRANSPORT__ZENOH_CONFIG: /secrets/dashboard.json5
-      BPP_TRANSPORT__PASSWORD_FILE: /secrets/dashboard.password
-    volumes:
-      - zenoh-secrets:/secrets:ro
-    healthcheck:
-      test: ["CMD", "bpp", "health", "--role", "dashboard", "--timeout", "5"]
+      <<: *secure-connect
+      BPP_TRANSPORT__ZENOH_CONFIG: /etc/bpp/zenoh/dashboard.json5
+      BPP_TRANSPORT__CREDENTIALS_FILE: /run/secrets/bpp/dashboard.credentials
+    volumes: *secure-volumes
 
 volumes:
   zenoh-secrets:

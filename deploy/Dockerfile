@@ -65,12 +65,12 @@ RUN pip install ".[all]" \
 FROM system AS runtime
 COPY --from=build /opt/bpp /opt/bpp
 # A numeric user, so that Kubernetes' runAsNonRoot can check it. /runs (the run directories)
-# and /secrets (compose.secure.yaml's Zenoh credentials) are its own, and so are the named
-# volumes mounted there, which start as a copy of them.
+# and /run/secrets/bpp (compose.secure.yaml's Zenoh credentials) are its own, and so are the
+# named volumes mounted there, which start as a copy of them.
 RUN useradd --create-home --uid 10001 --user-group bpp \
-    && mkdir -p /runs /secrets \
-    && chown 10001:10001 /runs /secrets \
-    && chmod 0700 /secrets
+    && mkdir -p /runs /run/secrets/bpp \
+    && chown 10001:10001 /runs /run/secrets/bpp \
+    && chmod 0700 /run/secrets/bpp
 WORKDIR /app
 COPY configs ./configs
 USER 10001:10001

@@ -503,6 +503,25 @@ def test_compose_files_validate_against_the_compose_specification(tmp_path):
     assert result.returncode == 1 and "healthchek" in result.stdout + result.stderr
 
 
+def test_secure_override_uses_deploy_zenoh_and_parses(monkeypatch):
+    """compose.secure.yaml's configs are deploy/zenoh/'s files, and its commands are bpp's."""
+    secure = interpolate(yaml.safe_load(SECURE.read_text()), {})
+    base = load_compose({})
+    for name, service in base["services"].items():
+        layer = secure["services"][name]
+        assert "./deploy/zenoh:/etc/bpp/zenoh:ro" in layer["volumes"], name
+        assert layer["environment"]["BPP_TRANSPORT__CONNECT"] == '["tls/router:7447"]'
+        for key, value in {**service["environment"], **layer["environment"]}.items():
+            monkeypatch.setenv(key, value)
+        for command in (layer.get("command"), layer.get("healthcheck", {}).get("test", [])[2:]):
+            if command:
+                _parser().parse_args(command)
+    referenced = set(re.findall(r"/etc/bpp/zenoh/([\w.]+)", SECURE.read_text()))
+    assert referenced == {"router.json5", "learner.json5", "actor.json5", "dashboard.json5"}
+    for name in referenced:
+        assert (ROOT / "deploy" / "zenoh" / name).is_file(), f"deploy/zenoh/{name}"
+
+
 def test_compose_commands_are_valid_bpp_commands(monkeypatch):
     """Every service's command and healthcheck parses with the bpp CLI, in the service's
     environment."""
