@@ -243,6 +243,9 @@ class Compose:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     start_new_session=True,
+                    # Below the healthchecks, which Docker would run beside them on more
+                    # cores than this 2-core machine has.
+                    preexec_fn=lambda: os.nice(5),
                 )
             self.groups.append(self.procs[replica].pid)
             started.append(replica)
@@ -398,7 +401,7 @@ def test_compose_file_runs_trains_checks_health_resumes_and_stops_cleanly(tmp_pa
         for index in indices:
             assert f"actor{index}: acting with weights" in actor_logs
 
-        with ThreadPoolExecutor(len(compose.procs)) as pool:  # the checks run side by side
+        with ThreadPoolExecutor(2) as pool:  # two at a time, on this 2-core machine
             replicas = list(compose.procs)
             healthy = dict(zip(replicas, pool.map(compose.wait_healthy, replicas), strict=True))
         assert re.fullmatch(r"healthy: learner0 runs: step \d+, \d+ updates", healthy["learner-1"])
@@ -424,6 +427,9 @@ def test_compose_file_runs_trains_checks_health_resumes_and_stops_cleanly(tmp_pa
         assert int(resumed.split()[4].rstrip(",")) >= steps
         assert compose.stop("learner") == {"learner-1": 0}
         assert "resumed" in compose.log("learner-1")
+        gone = compose.healthcheck("learner-1")  # the router is up, the learner is not
+        assert gone.returncode == 1, gone.stdout + gone.stderr
+        assert gone.stdout.strip().endswith("no learner is alive")
 
         assert compose.stop("router") == {"router-1": 0}
         # The router is gone: its own healthcheck now fails (bounded by --timeout).
