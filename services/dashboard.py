@@ -104,15 +104,17 @@ _DISPERSION_NAMES = {
 def blueprint(algo: str = "sac", maniskill: bool = False) -> rrb.Blueprint:
     """The default layout: the policy's rotation distribution and the log on the left, the
     curves in a grid on the right (``algo`` ``"ppo"`` shows KL and clip fraction instead
-    of the replay ratio; ``maniskill`` adds the end-effector poses of the evaluations)."""
+    of the replay ratio; ``maniskill`` shows the success rate instead of Wahba's rotation
+    error, and adds the end-effector poses of the evaluations)."""
 
     def series(origin: str, name: str) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(origin=origin, name=name)
 
     curves = [
         series("/return", "Episode return (train, eval)"),
-        series("/success", "Success rate"),
-        series("/angle_error_deg", "Rotation error (deg)"),
+        series("/success", "Success rate")
+        if maniskill
+        else series("/angle_error_deg", "Rotation error (deg)"),
         series("/loss", "Losses"),
         series("/entropy", "Entropy and temperature"),
         series("/ppo", "PPO: KL and clip fraction")
@@ -171,7 +173,12 @@ def open_recording(
     The recording id is the run id, so the recordings of one run (a resumed
     ``bpp train`` writes a new file) merge when opened together.
     """
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+    # Every chunk carries its own schema, and rerun's default tick puts nearly every metric
+    # report in chunks of its own (one per entity): a file alone gathers 10 s of rows per
+    # chunk, which makes it several times smaller; a live viewer gets them within a second.
+    live = outputs.serve or outputs.connect is not None
+    batching = rr.ChunkBatcherConfig(flush_tick=1.0 if live else 10.0)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id, batcher_config=batching)
     sinks: list[Any] = []
     server = None
     if outputs.save is not None:
