@@ -63,7 +63,7 @@ _log = logging.getLogger(__name__)
 #: The rerun application id of every bpp recording (the recording id is the run id).
 APPLICATION_ID = "bpp"
 
-#: Learner metrics drawn under their own entity paths (everything is also kept at
+#: Learner metrics drawn under their own entity paths (the others go to
 #: ``metrics/<source>/<key>``).
 LEARNER_SERIES: dict[str, str] = {
     "episode_return_mean": "return/train/mean",
@@ -253,9 +253,10 @@ class Dashboard:
 
     # ---- messages ---------------------------------------------------------------
     def log_metrics(self, report: MetricsReport) -> None:
-        """Every value at ``metrics/<source>/<key>``; the known ones also at their panel's path
-        (:data:`LEARNER_SERIES`, actors' rates and drops); new rejections and checkpoints as
-        text."""
+        """The known values at their panel's path (:data:`LEARNER_SERIES`, actors' rates and
+        drops), every other one at ``metrics/<source>/<key>``; new rejections, evaluations
+        and checkpoints also as text. (Each entity costs a chunk per flush, in the file and
+        in the viewer, so no value is logged twice.)"""
         learner = report.source == "learner"
         with self._lock:
             if learner:
@@ -263,11 +264,12 @@ class Dashboard:
             step = report.step if learner else self._global_step(report.step)
             self._at(step, report.wall_time)
             for key, value in report.values.items():
-                self._scalar(f"metrics/{report.source}/{key}", value)
                 if learner and key in LEARNER_SERIES:
                     self._scalar(LEARNER_SERIES[key], value)
                 elif not learner and key in _ACTOR_SERIES:
                     self._scalar(f"{_ACTOR_SERIES[key]}/{report.source}", value)
+                else:
+                    self._scalar(f"metrics/{report.source}/{key}", value)
             if learner:
                 self._learner_text(report)
 

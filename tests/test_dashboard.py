@@ -209,6 +209,9 @@ def test_bpp_train_records_the_run_as_metrics_jsonl_says(tmp_path):
     train(config)
     run_dir = config.run_dir
     rows = read_rrd(run_dir / "dashboard.rrd")
+    reader = rr.chunk.RrdReader(str(run_dir / "dashboard.rrd"))
+    assert [r.recording_id for r in reader.recordings()] == ["dash"]  # the run id
+    assert len(reader.blueprints()) == 1  # the default layout travels with the recording
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     train_records = [r for r in records if r["kind"] == "train"]
     evals = [r for r in records if r["kind"] == "eval"]
@@ -368,7 +371,7 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
     assert "dashboard: closed" in procs.log("dashboard")
     rows = read_rrd(rrd)
     for actor in ("actor0", "actor1"):
-        assert f"metrics/{actor}/steps_per_s" in rows, sorted(rows)
+        assert f"metrics/{actor}/batches_sent" in rows, sorted(rows)
         assert f"throughput/produced/{actor}" in rows and f"return/train/{actor}" in rows
     for path in ("metrics/learner/n_updates", "return/train/mean", "loss/critic", "lag/max"):
         assert path in rows, path
