@@ -406,7 +406,12 @@ def _run_dashboard(args: argparse.Namespace) -> int:
 
     def body(transport: Any, stop: threading.Event) -> int:
         maniskill = config.env.name != WAHBA
-        dashboard = Dashboard(open_recording(config.run_id, outputs, config.algo, maniskill))
+        try:
+            recording = open_recording(config.run_id, outputs, config.algo, maniskill)
+        except (OSError, RuntimeError) as err:  # a port in use, a file that cannot be written
+            print(f"bpp: error: cannot open the dashboard's outputs: {err}", file=sys.stderr)
+            return 2
+        dashboard = Dashboard(recording)
         DashboardService(dashboard, transport, Limits.from_config(config.transport))
         logging.getLogger("services").info("dashboard of run %s: listening", config.run_id)
         stop.wait()
