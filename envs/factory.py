@@ -32,6 +32,7 @@ from typing import Literal
 import gymnasium as gym
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from envs.faults import FaultyEnv
 from envs.maniskill.config import MANISKILL_TASKS, ManiSkillConfig
 from envs.wahba import WahbaBatch, WahbaConfig, WahbaEnv
 
@@ -75,6 +76,12 @@ class EnvConfig(BaseModel):
     maniskill: ManiSkillConfig = Field(
         default_factory=ManiSkillConfig, description="ManiSkill task settings."
     )
+    fault_at_step: int | None = Field(
+        None,
+        ge=1,
+        description="Fault injection (tests of recovery): every built env raises "
+        "InjectedFaultError from its N-th step call (envs/faults.py). None: never.",
+    )
 
     @field_validator("name")
     @classmethod
@@ -104,15 +111,22 @@ class EnvConfig(BaseModel):
 
 
 def make_from_config(config: EnvConfig) -> gym.Env | WahbaBatch:
-    """Build the environment ``config`` describes (see the module docstring)."""
+    """Build the environment ``config`` describes (see the module docstring); with
+    ``fault_at_step`` set, wrapped in a :class:`envs.faults.FaultyEnv`."""
+    env: gym.Env | WahbaBatch
     if config.name == WAHBA:
         if config.num_envs > 1:
-            return WahbaBatch(config.num_envs, config.wahba, seed=config.seed)
-        return WahbaEnv(config.wahba, seed=config.seed)
-    # Imported here: it pulls in mani_skill and sapien, which Wahba users never need.
-    from envs.maniskill.make import make_pose_env
+            env = WahbaBatch(config.num_envs, config.wahba, seed=config.seed)
+        else:
+            env = WahbaEnv(config.wahba, seed=config.seed)
+    else:
+        # Imported here: it pulls in mani_skill and sapien, which Wahba users never need.
+        from envs.maniskill.make import make_pose_env
 
-    return make_pose_env(config.name, config.resolved_action_mode, config.maniskill, config.seed)
+        env = make_pose_env(config.name, config.resolved_action_mode, config.maniskill, config.seed)
+    if config.fault_at_step is not None:
+        return FaultyEnv(env, config.fault_at_step)  # type: ignore[return-value]
+    return env
 
 
 def make(

@@ -23,7 +23,8 @@ Other observations pass unchanged.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,7 +40,9 @@ from services.messages import TransitionBatch, Weights, from_flat
 from services.policy import build_head, build_policy
 
 __all__ = [
+    "MAX_CONSECUTIVE_ENV_FAILURES",
     "Actor",
+    "EnvFailureError",
     "EnvGroup",
     "Episodes",
     "episode_seed",
@@ -49,6 +52,21 @@ __all__ = [
     "summarize",
     "wahba_points",
 ]
+
+_log = logging.getLogger(__name__)
+
+#: Env failures in a row (no batch completed between them) after which an actor gives up
+#: and raises: a broken build, not a rare crash. Under ``bpp launch`` it is then restarted.
+MAX_CONSECUTIVE_ENV_FAILURES = 3
+
+
+class EnvFailureError(RuntimeError):
+    """An env's ``step`` raised; :class:`EnvGroup` has rebuilt it (see :meth:`EnvGroup.step`)."""
+
+
+def _unwrapped(env: Any) -> Any:
+    """The innermost env of a wrapper (gymnasium's or :class:`envs.faults.FaultyEnv`)."""
+    return getattr(env, "unwrapped", env)
 
 
 def wahba_points(obs: np.ndarray) -> np.ndarray:
@@ -99,13 +117,21 @@ class EnvGroup:
     gymnasium envs (each reset when its episode ends). :meth:`step` returns
     ``next_obs`` as the real observation after the step, also where an
     episode ended; :attr:`obs` is then the first observation of the next one.
+
+    ``rebuild`` (optional) builds one env like those given (a WahbaBatch for a
+    batched group); with it, an env whose ``step`` raises is replaced (see
+    :meth:`step`), and :attr:`failures` counts the replacements.
     """
 
     def __init__(
-        self, envs: WahbaBatch | Sequence[gym.Env], seed: int, actor_index: int = 0
+        self,
+        envs: WahbaBatch | Sequence[gym.Env],
+        seed: int,
+        actor_index: int = 0,
+        rebuild: Callable[[], Any] | None = None,
     ) -> None:
-        self.batched = isinstance(envs, WahbaBatch)
-        self.envs: list[Any] = [envs] if self.batched else list(envs)
+        self.batched = isinstance(_unwrapped(envs), WahbaBatch)
+        self.envs: list[Any] = [envs] if self.batched else list(envs)  # type: ignore[list-item]
         if not self.envs:
             raise ValueError("an EnvGroup needs at least one environment")
         first = self.envs[0]
@@ -114,7 +140,9 @@ class EnvGroup:
             first.single_observation_space if self.batched else first.observation_space
         )
         self.single_action_space = first.single_action_space if self.batched else first.action_space
-        self.wahba = self.batched or isinstance(first, WahbaEnv)
+        self.wahba = self.batched or isinstance(_unwrapped(first), WahbaEnv)
+        self.rebuild = rebuild
+        self.failures = 0
         self.obs_shape = sent_obs_shape(self.single_observation_space.shape, self.wahba)
         self.seed = seed
         self.actor_index = actor_index
@@ -150,10 +178,22 @@ class EnvGroup:
         """Step every env; returns ``(next_obs, reward, terminated, truncated)`` as arrays.
 
         Finished episodes are appended to ``episodes``; their envs are reset.
+
+        If env ``i``'s ``step`` raises and the group has ``rebuild``, env ``i``
+        is closed and replaced by a new one, its episode in flight is dropped
+        (not reported; the next episode has the next seed), and
+        :class:`EnvFailureError` is raised: this step has no transition for env
+        ``i``. The other envs keep their state (those stepped before ``i``
+        have moved on). Without ``rebuild`` the env's exception propagates.
         """
         current = self.obs  # resets the envs on first use
         if self.batched:
-            raw, reward, terminated, truncated, info = self.envs[0].step(actions)
+            try:
+                raw, reward, terminated, truncated, info = self.envs[0].step(actions)
+            except Exception as err:
+                self._replace(0, err)
+                self._obs = None  # the new batch starts its next episodes at the next use
+                raise EnvFailureError(f"env 0 failed: {err!r}") from err
             next_obs = self._convert(raw)
             reward = np.asarray(reward, dtype=np.float64)
             for j in range(self.n_envs):
@@ -168,7 +208,15 @@ class EnvGroup:
         truncated = np.empty(self.n_envs, dtype=bool)
         new_obs = current.copy()
         for i, env in enumerate(self.envs):
-            raw, r, te, tr, info = env.step(actions[i])
+            try:
+                raw, r, te, tr, info = env.step(actions[i])
+            except Exception as err:
+                self._replace(i, err)
+                new_obs[i] = self._reset_one(i)
+                self._returns[i] = 0.0
+                self._lengths[i] = 0
+                self._obs = new_obs
+                raise EnvFailureError(f"env {i} failed: {err!r}") from err
             next_obs[i] = self._convert(raw)
             reward[i], terminated[i], truncated[i] = r, te, tr
             self._returns[i] += r
@@ -183,6 +231,22 @@ class EnvGroup:
                 new_obs[i] = next_obs[i]
         self._obs = new_obs
         return next_obs, reward, terminated, truncated
+
+    def _replace(self, i: int, err: Exception) -> None:
+        """Env ``i`` raised ``err``: close it (whatever that raises), build a new one."""
+        if self.rebuild is None:
+            raise err
+        self.failures += 1
+        _log.error(
+            "env %d of actor %d failed in step (%r); rebuilding it and dropping its episode "
+            "in flight (env failure %d)", i, self.actor_index, err, self.failures,
+        )  # fmt: skip
+        try:
+            self.envs[i].close()
+        except Exception as close_err:  # a crashed simulator may not close cleanly
+            _log.warning("closing the failed env %d raised %r", i, close_err)
+        self.envs[i] = self.rebuild()
+        self.episode[i] += 1
 
     def restart(self, episode: Sequence[int]) -> None:
         """Continue from the given episode counters; unfinished episodes start over."""
@@ -215,12 +279,14 @@ class Actor:
         envs: WahbaBatch | Sequence[gym.Env] | None = None,
         actor_id: str | None = None,
     ) -> None:
+        rebuild = None
         if envs is None:
             built = make_from_config(config.env)
-            envs = built if isinstance(built, WahbaBatch) else [built]
+            envs = built if isinstance(_unwrapped(built), WahbaBatch) else [built]
+            rebuild = lambda: make_from_config(config.env)  # noqa: E731
         self.config = config
         self.actor_id = actor_id or f"{config.run_id}-actor{actor_index}"
-        self.group = EnvGroup(envs, config.seed, actor_index)
+        self.group = EnvGroup(envs, config.seed, actor_index, rebuild=rebuild)
         self.obs_shape = self.group.obs_shape
         self.action_space = self.group.single_action_space
         self.head = build_head(config.head, self.action_space)
@@ -232,6 +298,7 @@ class Actor:
         self.with_info = config.algo == "ppo"
         self.random_steps = int(random_steps)
         self.steps = 0  # transitions produced
+        self.steps_dropped = 0  # transitions of batches an env failure cut short
         self.version = -1  # no weights yet
         self.incarnation = -1  # of the learner that made them
         self.rng = np.random.Generator(
@@ -291,10 +358,26 @@ class Actor:
         ``random_steps`` transitions. The batch's ``policy_version`` is the
         weights version used, or ``-1`` if every step was a warm-up step.
         Finished episodes ride along.
+
+        An env failure (:class:`EnvFailureError`: the env was rebuilt) discards the
+        batch in progress, counted in :attr:`steps_dropped`, and collects it
+        again; after :data:`MAX_CONSECUTIVE_ENV_FAILURES` failures in a row the
+        last one is raised.
         """
         if n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+        failures = 0
+        while True:
+            try:
+                return self._collect(n_steps, warmup)
+            except EnvFailureError:
+                failures += 1
+                if failures >= MAX_CONSECUTIVE_ENV_FAILURES:
+                    raise
+
+    def _collect(self, n_steps: int, warmup: bool | None) -> TransitionBatch:
         E = self.n_envs
+        start_steps = self.steps
         obs = np.empty((n_steps, E, *self.obs_shape), dtype=np.float32)
         next_obs = np.empty_like(obs)
         actions = np.empty((n_steps, E, self.action_space.shape[0]), dtype=np.float32)
@@ -318,7 +401,12 @@ class Actor:
                 if log_prob is not None:
                     log_prob[t], value[t] = lp, v
             actions[t] = a
-            next_obs[t], reward[t], terminated[t], truncated[t] = self.group.step(a, episodes)
+            try:
+                next_obs[t], reward[t], terminated[t], truncated[t] = self.group.step(a, episodes)
+            except EnvFailureError:
+                self.steps_dropped += self.steps - start_steps
+                self.steps = start_steps
+                raise
             self.steps += E
         return TransitionBatch(
             actor_id=self.actor_id,

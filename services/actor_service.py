@@ -14,6 +14,19 @@ PPO: once it has sent ``ppo.max_policy_lag + 1`` rollout segments with
 version ``v`` (one, for synchronous PPO) it waits for a newer version
 before collecting again, since the learner could not use more data of ``v``.
 
+**Without a learner.** The actor watches the learner's liveliness token
+(``bpp/<run>/alive/learner/*``). While none is alive, after one was, it keeps
+stepping but drops each transition batch instead of sending it, counted in
+``dropped/no_learner``; the batches keep their sequence numbers, so the next
+learner counts them as gaps too. Its memory stays what it was: nothing
+queues. It goes on sending as soon as a learner is back, and swaps in that
+learner's weights when they arrive. (PPO actors wait for newer weights
+after ``max_policy_lag + 1`` segments, as always.)
+
+**A failing env.** An env whose step raises is rebuilt, its episode in
+flight dropped and the batch in progress discarded (``env_failures``,
+``dropped/env_steps``); see :meth:`services.actor.Actor.collect`.
+
 **Warm-up.** SAC acts uniformly at random until the learner's first update
 (weights version 0 means "not trained yet"), so ``sac.learning_starts``
 counts transitions across all actors, as one SB3 process counts its own.
@@ -122,9 +135,13 @@ class ActorService:
         self.acked = -1  # our last batch the learner has taken
         self._acked_at = -math.inf
         self.paced_s = 0.0  # time spent waiting for the learner (actor.max_unconsumed)
+        self.learners: set[str] = set()  # learner tokens alive
+        self.learner_gone = False  # a learner left and none is alive
+        self.dropped_no_learner = 0
         transport.subscribe_weights(self._on_weights)
         if config.actor.max_unconsumed is not None:
             transport.subscribe("acks", self._on_acks)
+        transport.watch_alive(self._on_alive)
         transport.declare_alive("actor", self.name)
 
     # ---- weights ------------------------------------------------------------------
@@ -141,6 +158,24 @@ class ActorService:
         with self._lock:
             if self._latest is None or weights.stamp > self._latest.stamp:
                 self._latest = weights
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        """Transport thread: track the learner's liveliness (see "Without a learner")."""
+        if role != "learner":
+            return
+        with self._lock:
+            if alive:
+                self.learners.add(ident)
+            else:
+                self.learners.discard(ident)
+            was_gone, self.learner_gone = self.learner_gone, not self.learners
+        if self.learner_gone and not was_gone:
+            _log.warning(
+                "%s: the learner (%s) is gone; dropping batches, counted in "
+                "dropped/no_learner, until one is back", self.name, ident,
+            )  # fmt: skip
+        elif was_gone and alive:
+            _log.info("%s: learner %s is back; sending again", self.name, ident)
 
     def _on_acks(self, source: str, payload: bytes) -> None:
         try:
@@ -248,7 +283,12 @@ class ActorService:
             self.generator.set_state(torch.get_rng_state())
         batch = dataclasses.replace(batch, seq=self.seq, incarnation=self.actor.incarnation)
         self.seq += 1
-        self._send("transitions", encode_transitions(batch, self.config.run_id))
+        with self._lock:
+            gone = self.learner_gone
+        if gone:
+            self.dropped_no_learner += 1
+        else:
+            self._send("transitions", encode_transitions(batch, self.config.run_id))
         if batch.episode_return.size:
             self._send("episodes", encode_episodes(self._episode_report(batch), self.config.run_id))
         version, count = self.sent
@@ -305,9 +345,15 @@ class ActorService:
             "batches_sent": float(self.seq),
             "weights_loaded": float(self.weights_loaded),
             "paced_s": self.paced_s,
+            "dropped/no_learner": float(self.dropped_no_learner),
+            "env_failures": float(self.actor.group.failures),
+            "dropped/env_steps": float(self.actor.steps_dropped),
         }
         if self.outbox is not None:
             out["dropped/outbox"] = float(self.outbox.dropped)
+            out["dropped/outbox/transitions"] = float(
+                self.outbox.dropped_by_channel.get("transitions", 0)
+            )
             out["outbox_len"] = float(len(self.outbox))
         with self._lock:
             for reason, count in self.weights_rejected.items():
@@ -315,6 +361,7 @@ class ActorService:
         return out
 
     def publish_metrics(self, every_s: float) -> None:
+        """Publish :meth:`metrics` if ``every_s`` seconds passed since the last (0: now)."""
         now = time.monotonic()
         if now - self._last_metrics < every_s:
             return
@@ -329,7 +376,11 @@ class ActorService:
         """Until ``stop``: wait for weights, then produce (or evaluate) and publish."""
         if not self.wait_for_weights(stop):
             return
-        _log.info("%s: acting with weights version %d", self.name, self.actor.version)
+        _log.info(
+            "%s: acting with weights version %d (incarnation %d), %.2f s after it started",
+            self.name, self.actor.version, self.actor.incarnation,
+            time.monotonic() - self._started,
+        )  # fmt: skip
         metrics_every = self.config.learner.metrics_every_s
         last_eval = -1e9
         while not stop.is_set():
@@ -346,6 +397,7 @@ class ActorService:
                 if self.step() is None:
                     stop.wait(0.002)  # PPO: newer weights are on their way
             self.publish_metrics(metrics_every)
+        self.publish_metrics(0.0)  # the final counts, for whoever keeps the books
 
     def close(self) -> None:
         if self.outbox is not None:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
@@ -124,7 +125,9 @@ def save_checkpoint(
 
     ``metadata`` (JSON-able: config, counters, RNG states) goes into
     ``state.json`` beside the structure. The newest ``keep`` checkpoints are
-    kept, older ones deleted. Returns the checkpoint directory.
+    kept, older ones deleted. Returns the checkpoint directory. A failed write
+    (a full disk, a read-only directory) raises OSError and leaves the previous
+    checkpoint, and ``latest`` naming it, as they were.
     """
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
@@ -134,10 +137,36 @@ def save_checkpoint(
     tmp = root / f"step_{step:012d}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    tmp.mkdir()
     tensors: dict[str, Tensor] = {}
     structure = _encode(dict(state), "", tensors)
-    save_file(tensors, str(tmp / _TENSORS))
+    tmp.mkdir()
+    try:
+        _write(tmp, step, structure, tensors, metadata)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk should not keep the partial copy
+        raise
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    _write_text_atomic(root / _LATEST, final.name + "\n")
+    existing = sorted(p for p in root.glob("step_*") if p.is_dir() and not p.name.endswith(".tmp"))
+    for old in existing[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def _write(
+    tmp: Path,
+    step: int,
+    structure: Any,
+    tensors: dict[str, Tensor],
+    metadata: Mapping[str, Any],
+) -> None:
+    """The two files of a checkpoint into ``tmp``, fsynced; OSError if a write fails."""
+    try:
+        save_file(tensors, str(tmp / _TENSORS))
+    except SafetensorError as err:  # its I/O errors (ENOSPC, EFBIG, EACCES) are not OSErrors
+        raise OSError(f"cannot write {tmp / _TENSORS}: {err}") from err
     _fsync(tmp / _TENSORS)
     document = {
         "format": CHECKPOINT_FORMAT,
@@ -153,14 +182,6 @@ def save_checkpoint(
         json.dump(document, f)
         f.flush()
         os.fsync(f.fileno())
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    _write_text_atomic(root / _LATEST, final.name + "\n")
-    existing = sorted(p for p in root.glob("step_*") if p.is_dir() and not p.name.endswith(".tmp"))
-    for old in existing[:-keep]:
-        shutil.rmtree(old)
-    return final
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:

@@ -7,7 +7,9 @@ Data path, on the transport's thread (:meth:`LearnerService.on_transitions`)::
 A frame that fails validation is counted under ``rejected/<reason>`` and
 changes nothing else. A full queue drops its *oldest* batch
 (``dropped/queue``); a jump in an actor's sequence numbers counts the batches
-in between as lost (``lost/gaps``).
+in between as lost (``lost/gaps``). Per actor, ``received/<actor>``,
+``lost/gaps/<actor>`` and ``next_seq/<actor>`` close its books: of an
+actor that never restarted, ``next_seq = received + gaps``.
 
 Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
 
@@ -155,6 +157,8 @@ class _Ingest:
         self.lost_gaps = 0
         self.batches_received = 0
         self.next_seq: dict[str, int] = {}
+        self.received_by: dict[str, int] = {}
+        self.gaps_by: dict[str, int] = {}
 
     def reject(self, reason: str) -> None:
         with self.cond:
@@ -162,12 +166,15 @@ class _Ingest:
 
     def push(self, batch: TransitionBatch) -> None:
         with self.cond:
-            expected = self.next_seq.get(batch.actor_id)
+            actor = batch.actor_id
+            expected = self.next_seq.get(actor)
             if expected is not None and batch.seq > expected:
                 self.lost_gaps += batch.seq - expected
+                self.gaps_by[actor] = self.gaps_by.get(actor, 0) + batch.seq - expected
             # A sequence that starts over is a restarted actor: a new stream.
-            self.next_seq[batch.actor_id] = batch.seq + 1
+            self.next_seq[actor] = batch.seq + 1
             self.batches_received += 1
+            self.received_by[actor] = self.received_by.get(actor, 0) + 1
             if len(self.queue) >= self.capacity:
                 self.queue.popleft()
                 self.dropped_queue += 1
@@ -175,21 +182,36 @@ class _Ingest:
             self.cond.notify()
 
     def counters(self) -> dict[str, Any]:
-        """The counts a checkpoint keeps, so they run on across a resume."""
+        """The counts a checkpoint keeps, so they run on across a resume.
+
+        With them go the sequence numbers expected next from each actor: a resumed
+        learner counts as lost (``lost/gaps``) every batch an actor numbered after the
+        checkpoint, those its crashed predecessor took in and those sent while no learner
+        ran alike.
+        """
         with self.cond:
             return {
                 "rejected": dict(self.rejected),
                 "dropped_queue": self.dropped_queue,
                 "lost_gaps": self.lost_gaps,
                 "batches_received": self.batches_received,
+                "next_seq": dict(self.next_seq),
+                "received_by": dict(self.received_by),
+                "gaps_by": dict(self.gaps_by),
             }
 
     def load_counters(self, saved: Mapping[str, Any]) -> None:
+        def counts(key: str) -> dict[str, int]:
+            return {str(k): int(v) for k, v in saved.get(key, {}).items()}
+
         with self.cond:
-            self.rejected = {str(k): int(v) for k, v in saved.get("rejected", {}).items()}
+            self.rejected = counts("rejected")
             self.dropped_queue = int(saved.get("dropped_queue", 0))
             self.lost_gaps = int(saved.get("lost_gaps", 0))
             self.batches_received = int(saved.get("batches_received", 0))
+            self.next_seq = counts("next_seq")
+            self.received_by = counts("received_by")
+            self.gaps_by = counts("gaps_by")
 
     def pop(self) -> TransitionBatch | None:
         with self.cond:
@@ -462,6 +484,10 @@ class LearnerService:
             out["lost/gaps"] = float(self.ingest.lost_gaps)
             out["batches_received"] = float(self.ingest.batches_received)
             out["actors_alive"] = float(len(self.actors_alive))
+            for actor, n in sorted(self.ingest.received_by.items()):
+                out[f"received/{actor}"] = float(n)
+                out[f"lost/gaps/{actor}"] = float(self.ingest.gaps_by.get(actor, 0))
+                out[f"next_seq/{actor}"] = float(self.ingest.next_seq[actor])
         out["actors_seen"] = float(len(self.actors_seen))
         out["rejected_total"] = float(sum(rejected.values()))
         out.update({f"rejected/{k}": float(v) for k, v in sorted(rejected.items())})
