@@ -129,6 +129,7 @@ class ActorService:
         self.weights_loaded = 0
         self.eval_version: tuple[int, int] | None = None
         self._latest: Weights | None = None
+        self._arrived = threading.Event()  # weights came since wait_for_weights last looked
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._last_metrics = 0.0
@@ -158,6 +159,7 @@ class ActorService:
         with self._lock:
             if self._latest is None or weights.stamp > self._latest.stamp:
                 self._latest = weights
+        self._arrived.set()
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
         """Transport thread: track the learner's liveliness (see "Without a learner")."""
@@ -226,6 +228,7 @@ class ActorService:
         last_log = -1e9
         delay = 0.1
         while not stop.is_set():
+            self._arrived.clear()
             if self._apply_newest():
                 return True
             payload = self.transport.fetch_weights(timeout_s=poll_s)
@@ -241,8 +244,9 @@ class ActorService:
                     ", ".join(self.config.transport.connect) or "(in-process)",
                 )
                 last_log = now
-            stop.wait(delay)
-            delay = min(2 * delay, 2.0)
+            # Woken at once by a learner's first publish; stop is seen within a second.
+            self._arrived.wait(delay)
+            delay = min(2 * delay, 1.0)
         return False
 
     @property

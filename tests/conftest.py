@@ -25,3 +25,13 @@ def pick_free_port() -> int:
 @pytest.fixture
 def free_port() -> int:
     return pick_free_port()
+
+
+@pytest.fixture
+def procs(tmp_path):
+    """Service processes of one test (tests/service_procs.py), all ended at its end."""
+    from service_procs import Procs
+
+    p = Procs(tmp_path)
+    yield p
+    p.close()

@@ -4,112 +4,12 @@ Each test starts its own router on a free port, ends every process it started
 by its process group, and is bounded in time.
 """
 
-import contextlib
-import json
-import os
-import signal
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import pytest
+from service_procs import metrics_records, wait_for, write_config
 
 pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
-
-ROOT = Path(__file__).resolve().parent.parent
-NET = {
-    "encoder": "pointnet",
-    "pointnet": {"conv_widths": [8, 16], "head_widths": [16], "features_dim": 16},
-    "hidden": [16],
-}
-
-
-def write_config(path: Path, run_id: str, output_dir: Path, **extra) -> Path:
-    data = {
-        "run_id": run_id,
-        "seed": 1,
-        "env": {"num_envs": 4, "wahba": {"n_matches": 8}},
-        "algo": "sac",
-        "head": {"kind": "bpp_rotation"},
-        "sac": {"buffer_size": 2000, "batch_size": 16, "learning_starts": 64, "net": NET},
-        "total_steps": 1600,
-        "eval_every": 0,
-        "eval_episodes": 20,
-        "log_every": 200,
-        "output_dir": str(output_dir),
-        "progress": False,
-        "actor": {"steps_per_batch": 4, "max_unconsumed": 2},
-        "learner": {"metrics_every_s": 0.5},
-        **extra,
-    }
-    path.write_text(json.dumps(data))  # JSON is YAML
-    return path
-
-
-class Procs:
-    """Processes started by a test, each in its own process group; all ended at exit."""
-
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
-        with open(self.tmp / f"{name}.log", "w") as log:  # the child keeps its own copy
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *args],
-                cwd=ROOT,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=env,
-                start_new_session=True,
-            )
-        self.procs[name] = proc
-        return proc
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text()
-
-    def stop(self, name: str, sig=signal.SIGTERM, timeout_s=15.0) -> int:
-        proc = self.procs[name]
-        if proc.poll() is None:
-            os.killpg(proc.pid, sig)
-        try:
-            return proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            return proc.wait(5)
-
-    def close(self):
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
-
-
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path)
-    yield p
-    p.close()
-
-
-def wait_for(predicate, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-
-def metrics_records(run_dir: Path):
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line]
 
 
 def test_router_learner_and_two_actors_train_together(procs, tmp_path, free_port):
