@@ -171,6 +171,8 @@ class ActorService:
             else:
                 self.learners.discard(ident)
             was_gone, self.learner_gone = self.learner_gone, not self.learners
+            if was_gone and alive:  # what went before is no new learner's to take
+                self.acked = max(self.acked, self.seq - 1)
         if self.learner_gone and not was_gone:
             _log.warning(
                 "%s: the learner (%s) is gone; dropping batches, counted in "
@@ -289,6 +291,8 @@ class ActorService:
         self.seq += 1
         with self._lock:
             gone = self.learner_gone
+            if gone:  # no one will take it: for the pacing it is consumed
+                self.acked = max(self.acked, batch.seq)
         if gone:
             self.dropped_no_learner += 1
         else:

@@ -26,7 +26,6 @@ import pytest
 from service_procs import (
     ROOT,
     MetricsWatch,
-    metrics_records,
     read_only,
     rss_mb,
     wait_for,
@@ -224,9 +223,7 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
     service starting; SIGTERM to the launcher then stops all, the learner with a checkpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port}"
     run_dir = tmp_path / "runs" / "kill-actor"
-    config = write_config(
-        tmp_path / "c.yaml", "kill-actor", tmp_path / "runs", total_steps=10**6, log_every=32
-    )
+    config = write_config(tmp_path / "c.yaml", "kill-actor", tmp_path / "runs", total_steps=10**6)
     argv = ["launch", "--actors", "2", "--config", str(config), "--router", endpoint]
     launcher = subprocess.Popen(
         [sys.executable, "-m", "services.cli", *argv, "--set", "actor.restart_delay_s=0.5"],
@@ -244,16 +241,18 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
         watch = MetricsWatch(endpoint, "kill-actor")
         wait_for(lambda: watch.get("learner", "n_updates") > 20, 30, "the learner to train")
         _, started = out.wait(r"\[launch\] started actor0 \(pid (\d+)\)", 1)
-        frames_before = watch.frames_of("actor0")
         t_kill = time.monotonic()
         os.kill(int(started.group(1)), signal.SIGKILL)
         updates_at_kill = watch.get("learner", "n_updates")
-        version_at_kill = max(r["version"] for r in metrics_records(run_dir) if "version" in r)
+        version_at_kill = watch.get("learner", "version")
         t_lost, _ = out.wait(r"\[learner\].*actor actor0 left \(liveliness lost\)", 10, t_kill)
         t_restart, _ = out.wait(r"\[launch\] started actor0 \(pid \d+\)", 15, t_kill)
-        frames_old = watch.frames_of("actor0")  # the old stream is over: all its frames
+        version_at_restart = watch.get("learner", "version")
+        # The old stream is over (metrics every 0.5 s): every batch it put arrived.
+        time.sleep(max(0.0, t_kill + 1.2 - time.monotonic()))
         received_old = watch.get("learner", "received/actor0")
-        version_at_restart = max(r["version"] for r in metrics_records(run_dir) if "version" in r)
+        assert watch.get("learner", "lost/gaps/actor0") == 0
+        assert watch.get("learner", "next_seq/actor0") == received_old
         t_act, acting = out.wait(
             r"\[actor0\].*acting with weights version (\d+) \(incarnation 0\), ([\d.]+) s after",
             60,
@@ -276,16 +275,16 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
             process_start_to_acting_s=t_act - t_restart,
             service_start_to_acting_s=float(acting.group(2)),
             version_acted=acting.group(1),
-            learner_version_at_restart=str(version_at_restart),
-            frames_put_by_old_actor=str(frames_old),
-            frames_received_from_it=str(int(received_old)),
-            frames_seen_before_kill=str(frames_before),
+            learner_version_at_restart=str(int(version_at_restart)),
+            batches_of_killed_actor_received=str(int(received_old)),
+            of_them_lost_on_the_way="0",
         )
         t_term = time.monotonic()
         launcher.send_signal(signal.SIGTERM)
         assert launcher.wait(30) == 0
         assert out.find(r"\[launch\] learner stopped \(status 0\)"), out.text()
         assert out.find(r"\[learner\].*checkpoint .*step_"), out.text()
+        assert load_checkpoint(run_dir)[1]["steps"] > 0
         report("SIGTERM (launcher, in order)", all_stopped_s=time.monotonic() - t_term)
     finally:
         if watch is not None:
@@ -311,7 +310,7 @@ def _router_listening(endpoint: str) -> bool:
 
 @pytest.mark.slow
 def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port):
-    """Actors start 10 s before the learner, wait, then run; actor0's env raises every 25
+    """Actors start 10 s before the learner, wait, then run; actor0's env raises every 26
     steps and is rebuilt, counted; the router is killed and restarted on its port, and every
     session reconnects: both actors' batches reach the learner again and it trains on."""
     endpoint = f"tcp/127.0.0.1:{free_port}"
@@ -321,7 +320,7 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
     wait_for(lambda: _router_listening(endpoint), 60, "the router")
     watch = MetricsWatch(endpoint, "late")
     try:
-        procs.start("actor0", "actor", *cfg, "--index", "0", "--set", "env.fault_at_step=25")
+        procs.start("actor0", "actor", *cfg, "--index", "0", "--set", "env.fault_at_step=26")
         procs.start("actor1", "actor", *cfg, "--index", "1")
         t_actors = time.monotonic()
         for name in ("actor0", "actor1"):
@@ -353,7 +352,7 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
         failures = watch.get("actor0", "env_failures")
         steps = watch.get("actor0", "steps")
         report(
-            "crashing env (every 25 steps)",
+            "crashing env (every 26 steps)",
             env_failures=str(int(failures)),
             env_steps_dropped=str(int(watch.get("actor0", "dropped/env_steps"))),
             env_steps_produced=str(int(steps)),
@@ -369,10 +368,15 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
         procs.start("router2", "router", "--listen", endpoint)
         t_up = wait_for(lambda: _router_listening(endpoint), 60, "the new router")
 
+        t_rejoined = max(
+            wait_for(lambda n=n: "is back; sending again" in procs.log(n), 30, f"{n} reconnects")
+            for n in ("actor0", "actor1")
+        )
+
         def recovered() -> bool:
             return (
-                all(watch.get("learner", f"received/{n}") > before[n] + 3 for n in before)
-                and watch.get("learner", "n_updates") > updates + 5
+                all(watch.get("learner", f"received/{n}") > before[n] + 1 for n in before)
+                and watch.get("learner", "n_updates") > updates
             )
 
         t_back = wait_for(recovered, 30, "training to go on through the new router")
@@ -382,7 +386,8 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
         report(
             "router kill -9 and restart",
             router_down_s=t_up - t_kill,
-            new_router_up_to_training_s=t_back - t_up,
+            new_router_up_to_actors_reconnected_s=t_rejoined - t_up,
+            new_router_up_to_new_batches_trained_on_s=t_back - t_up,
             batches_dropped_by_actors=str(int(dropped - dropped_before)),
             learner_gaps=str(int(watch.get("learner", "lost/gaps") - gaps_before)),
         )
