@@ -446,7 +446,8 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
         rss_before = {n: rss_mb(procs.procs[n].pid) for n in actors}
         procs.stop("learner", signal.SIGKILL)
         t_kill = time.monotonic()
-        _, meta = load_checkpoint(run_dir)  # the last one the dead learner wrote
+        last = latest_checkpoint(run_dir)  # the last one the dead learner wrote
+        state, meta = load_checkpoint(last)
         t_noticed = max(
             wait_for(lambda n=n: "is gone; dropping batches" in procs.log(n), 10, f"{n} notices")
             for n in actors
@@ -458,7 +459,6 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
             assert watch.get(n, "steps") > steps[n]  # stepping on
             assert watch.get(n, "dropped/no_learner") > 0  # and counting what it drops
             assert rss_mb(procs.procs[n].pid) - rss_before[n] < 5.0
-        dropped_while_down = sum(watch.get(n, "dropped/no_learner") for n in actors)
 
         procs.start("learner2", "learner", *cfg, "--resume")
         t_start = time.monotonic()
@@ -478,8 +478,8 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
             )
             for n in actors
         )
-        # SAC's replay buffer came back with the checkpoint.
-        state, _ = load_checkpoint(latest_checkpoint(run_dir))
+        # SAC's replay buffer is in the checkpoint the resume came from.
+        assert f"resumed {last}" in procs.log("learner2")
         replay = state["learner"]["algo"]["replay"]
         assert replay["size"] == min(meta["steps"], 2000) > 0
         wait_for(
@@ -490,14 +490,18 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
             30,
             "the resumed learner to train on",
         )
+        time.sleep(1.0)  # everyone's next metrics
+        dropped_while_down = sum(watch.get(n, "dropped/no_learner") for n in actors)
+        lost = watch.get("learner", "lost/gaps") - meta["ingest"]["lost_gaps"]
+        assert lost >= dropped_while_down > 0
         report(
             "learner kill -9, --resume",
             actors_noticed_s=t_noticed - t_kill,
             resume_start_to_resumed_s=t_resumed - t_start,
             resume_start_to_actors_following_s=t_follow - t_start,
             env_steps_lost_since_checkpoint=str(int(steps_at_kill - meta["steps"])),
-            batches_dropped_while_down=str(int(dropped_while_down)),
-            learner_gaps_after_resume=str(int(watch.get("learner", "lost/gaps"))),
+            batches_lost_counted_as_gaps=str(int(lost)),
+            of_them_dropped_by_actors_while_no_learner=str(int(dropped_while_down)),
         )
 
         # SIGTERM: a checkpoint, then exit 0.
