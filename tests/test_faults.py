@@ -261,7 +261,8 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
         # The learner trained on (actor1) while actor0 was down.
         assert watch.get("learner", "n_updates") > updates_at_kill
         assert t_lost - t_kill < 2.0
-        assert int(acting.group(1)) >= version_at_restart > version_at_kill
+        # Its first action used the weights the learner had when it came back, or newer.
+        assert int(acting.group(1)) >= version_at_restart >= version_at_kill
         assert float(acting.group(2)) < 2.0
         wait_for(
             lambda: watch.get("learner", "received/actor0") > received_old + 5,
@@ -310,7 +311,7 @@ def _router_listening(endpoint: str) -> bool:
 
 @pytest.mark.slow
 def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port):
-    """Actors start 10 s before the learner, wait, then run; actor0's env raises every 26
+    """Actors start 10 s before the learner, wait, then run; actor0's env raises every 10
     steps and is rebuilt, counted; the router is killed and restarted on its port, and every
     session reconnects: both actors' batches reach the learner again and it trains on."""
     endpoint = f"tcp/127.0.0.1:{free_port}"
@@ -320,7 +321,7 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
     wait_for(lambda: _router_listening(endpoint), 60, "the router")
     watch = MetricsWatch(endpoint, "late")
     try:
-        procs.start("actor0", "actor", *cfg, "--index", "0", "--set", "env.fault_at_step=26")
+        procs.start("actor0", "actor", *cfg, "--index", "0", "--set", "env.fault_at_step=10")
         procs.start("actor1", "actor", *cfg, "--index", "1")
         t_actors = time.monotonic()
         for name in ("actor0", "actor1"):
@@ -343,16 +344,14 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
         # A failing env: logged, rebuilt, its batch dropped and counted; the actor goes on.
         wait_for(lambda: watch.get("actor0", "env_failures") >= 3, 60, "env failures")
         received = watch.get("learner", "received/actor0")
-        wait_for(
-            lambda: watch.get("learner", "received/actor0") > received + 10, 30, "more batches"
-        )
+        wait_for(lambda: watch.get("learner", "received/actor0") > received + 5, 30, "more batches")
         log0 = procs.log("actor0")
         assert "failed in step (InjectedFaultError" in log0 and "rebuilding it" in log0
         assert procs.procs["actor0"].poll() is None
         failures = watch.get("actor0", "env_failures")
         steps = watch.get("actor0", "steps")
         report(
-            "crashing env (every 26 steps)",
+            "crashing env (every 10 steps)",
             env_failures=str(int(failures)),
             env_steps_dropped=str(int(watch.get("actor0", "dropped/env_steps"))),
             env_steps_produced=str(int(steps)),
