@@ -258,6 +258,7 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
             60,
             t_restart,
         )
+        version_at_act = watch.get("learner", "version")  # published at most 0.5 s ago
         # The learner trained on (actor1) while actor0 was down.
         assert watch.get("learner", "n_updates") > updates_at_kill
         assert t_lost - t_kill < 2.0
@@ -277,6 +278,7 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
             service_start_to_acting_s=float(acting.group(2)),
             version_acted=acting.group(1),
             learner_version_at_restart=str(int(version_at_restart)),
+            learner_version_when_it_acted=str(int(version_at_act)),
             batches_of_killed_actor_received=str(int(received_old)),
             of_them_lost_on_the_way="0",
         )
@@ -481,6 +483,10 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
         assert f"resumed {last}" in procs.log("learner2")
         replay = state["learner"]["algo"]["replay"]
         assert replay["size"] == min(meta["steps"], 2000) > 0
+        # and the resumed learner holds it from its first metrics on (a fresh replay would
+        # start empty and fill by 16 rows a batch).
+        wait_for(lambda: watch.get("learner", "incarnation") == 1, 30, "the resumed metrics")
+        assert watch.get("learner", "replay_size") >= replay["size"]
         wait_for(
             lambda: (
                 watch.get("learner", "incarnation") == 1
