@@ -187,12 +187,13 @@ class _Ingest:
         With them go the sequence numbers expected next from each actor: a resumed
         learner counts as lost (``lost/gaps``) every batch an actor numbered after the
         checkpoint, those its crashed predecessor took in and those sent while no learner
-        ran alike.
+        ran alike. The batches still queued are counted as dropped by the queue: the
+        checkpoint does not hold them, so a resumed learner never trains on them.
         """
         with self.cond:
             return {
                 "rejected": dict(self.rejected),
-                "dropped_queue": self.dropped_queue,
+                "dropped_queue": self.dropped_queue + len(self.queue),
                 "lost_gaps": self.lost_gaps,
                 "batches_received": self.batches_received,
                 "next_seq": dict(self.next_seq),

@@ -130,16 +130,18 @@ def test_a_resumed_learner_counts_what_its_predecessor_lost_as_gaps(tmp_path):
     for _ in range(3):
         actor.step()
     first.drain()
+    actor.step()  # seq 3: received, still queued at the checkpoint, so lost with the learner
     first.checkpoint()
-    for _ in range(4):  # taken in by a learner that then dies before its next checkpoint
+    for _ in range(3):  # seq 4..6: taken in by a learner that dies before its next checkpoint
         actor.step()
     first.transport.close()
     second = LearnerService(cfg, InProcessTransport(cfg.run_id, hub), spaces=spaces, resume=True)
-    batch = actor.step()  # seq 7: 3..6 are gone with the first learner
+    batch = actor.step()  # seq 7
     m = second.metrics()
     assert batch.seq == 7 and second.incarnation == 1
-    assert m["lost/gaps"] == 4 and m["lost/gaps/actor0"] == 4
-    assert m["received/actor0"] == 4 and m["next_seq/actor0"] == 8  # 3 restored + 1
+    assert m["dropped/queue"] == 1  # seq 3
+    assert m["lost/gaps"] == 3 and m["lost/gaps/actor0"] == 3  # seq 4..6
+    assert m["received/actor0"] == 5 and m["next_seq/actor0"] == 8  # 0..3 restored, and 7
 
 
 def test_a_failed_checkpoint_write_raises_oserror_and_keeps_the_previous_one(tmp_path):
@@ -443,7 +445,6 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
         )
 
         # kill -9 of the learner.
-        steps_at_kill = watch.get("learner", "num_timesteps")
         rss_before = {n: rss_mb(procs.procs[n].pid) for n in actors}
         procs.stop("learner", signal.SIGKILL)
         t_kill = time.monotonic()
@@ -504,9 +505,9 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
             actors_noticed_s=t_noticed - t_kill,
             resume_start_to_resumed_s=t_resumed - t_start,
             resume_start_to_actors_following_s=t_follow - t_start,
-            env_steps_lost_since_checkpoint=str(int(steps_at_kill - meta["steps"])),
             batches_lost_counted_as_gaps=str(int(lost)),
             of_them_dropped_by_actors_while_no_learner=str(int(dropped_while_down)),
+            of_them_received_after_the_checkpoint=str(int(lost - dropped_while_down)),
         )
 
         # SIGTERM: a checkpoint, then exit 0.
