@@ -294,13 +294,13 @@ def test_kill_9_of_an_actor_under_launch(tmp_path, free_port):
     finally:
         if watch is not None:
             watch.close()
-        if launcher.poll() is None:
-            launcher.send_signal(signal.SIGKILL)  # only the launcher; its children sweep below
+        if launcher.poll() is None:  # the test failed: the launcher cannot stop its children
+            launcher.send_signal(signal.SIGKILL)
             launcher.wait(10)
-        for _, line in out.lines:
-            if m := re.search(r"\[launch\] started \w+ \(pid (\d+)\)", line):
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(int(m.group(1)), signal.SIGKILL)
+            for _, line in out.lines:
+                if m := re.search(r"\[launch\] started \w+ \(pid (\d+)\)", line):
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(int(m.group(1)), signal.SIGKILL)
 
 
 def _links(endpoint: str) -> list[str]:
