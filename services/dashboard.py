@@ -63,7 +63,7 @@ _log = logging.getLogger(__name__)
 #: The rerun application id of every bpp recording (the recording id is the run id).
 APPLICATION_ID = "bpp"
 
-#: Learner metrics drawn under their own entity paths (everything is also kept at
+#: Learner metrics drawn under their own entity paths (the others go to
 #: ``metrics/<source>/<key>``).
 LEARNER_SERIES: dict[str, str] = {
     "episode_return_mean": "return/train/mean",
@@ -104,15 +104,17 @@ _DISPERSION_NAMES = {
 def blueprint(algo: str = "sac", maniskill: bool = False) -> rrb.Blueprint:
     """The default layout: the policy's rotation distribution and the log on the left, the
     curves in a grid on the right (``algo`` ``"ppo"`` shows KL and clip fraction instead
-    of the replay ratio; ``maniskill`` adds the end-effector poses of the evaluations)."""
+    of the replay ratio; ``maniskill`` shows the success rate instead of Wahba's rotation
+    error, and adds the end-effector poses of the evaluations)."""
 
     def series(origin: str, name: str) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(origin=origin, name=name)
 
     curves = [
         series("/return", "Episode return (train, eval)"),
-        series("/success", "Success rate"),
-        series("/angle_error_deg", "Rotation error (deg)"),
+        series("/success", "Success rate")
+        if maniskill
+        else series("/angle_error_deg", "Rotation error (deg)"),
         series("/loss", "Losses"),
         series("/entropy", "Entropy and temperature"),
         series("/ppo", "PPO: KL and clip fraction")
@@ -171,7 +173,12 @@ def open_recording(
     The recording id is the run id, so the recordings of one run (a resumed
     ``bpp train`` writes a new file) merge when opened together.
     """
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+    # Every chunk carries its own schema, and rerun's default tick puts nearly every metric
+    # report in chunks of its own (one per entity): a file alone gathers 10 s of rows per
+    # chunk, which makes it several times smaller; a live viewer gets them within a second.
+    live = outputs.serve or outputs.connect is not None
+    batching = rr.ChunkBatcherConfig(flush_tick=1.0 if live else 10.0)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id, batcher_config=batching)
     sinks: list[Any] = []
     server = None
     if outputs.save is not None:
@@ -246,9 +253,10 @@ class Dashboard:
 
     # ---- messages ---------------------------------------------------------------
     def log_metrics(self, report: MetricsReport) -> None:
-        """Every value at ``metrics/<source>/<key>``; the known ones also at their panel's path
-        (:data:`LEARNER_SERIES`, actors' rates and drops); new rejections and checkpoints as
-        text."""
+        """The known values at their panel's path (:data:`LEARNER_SERIES`, actors' rates and
+        drops), every other one at ``metrics/<source>/<key>``; new rejections, evaluations
+        and checkpoints also as text. (Each entity costs a chunk per flush, in the file and
+        in the viewer, so no value is logged twice.)"""
         learner = report.source == "learner"
         with self._lock:
             if learner:
@@ -256,11 +264,12 @@ class Dashboard:
             step = report.step if learner else self._global_step(report.step)
             self._at(step, report.wall_time)
             for key, value in report.values.items():
-                self._scalar(f"metrics/{report.source}/{key}", value)
                 if learner and key in LEARNER_SERIES:
                     self._scalar(LEARNER_SERIES[key], value)
                 elif not learner and key in _ACTOR_SERIES:
                     self._scalar(f"{_ACTOR_SERIES[key]}/{report.source}", value)
+                else:
+                    self._scalar(f"metrics/{report.source}/{key}", value)
             if learner:
                 self._learner_text(report)
 
