@@ -138,6 +138,15 @@ class ActorService:
                 self.weights_rejected[key] = self.weights_rejected.get(key, 0) + 1
             _log.warning("%s: rejected weights: %s", self.name, err)
             return
+        if weights.stamp < self.version:
+            # Older than the weights in use: a stale learner, a late delivery, or a forgery.
+            with self._lock:
+                self.weights_rejected["stale"] = self.weights_rejected.get("stale", 0) + 1
+            _log.warning(
+                "%s: ignored weights %s, older than %s in use", self.name, weights.stamp,
+                self.version,
+            )  # fmt: skip
+            return
         with self._lock:
             if self._latest is None or weights.stamp > self._latest.stamp:
                 self._latest = weights

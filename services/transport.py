@@ -40,6 +40,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from services.config import TransportConfig
@@ -215,8 +216,10 @@ def zenoh_config(
     """The ``zenoh.Config`` of ``config`` (``mode``/``listen`` override it, for a router).
 
     Starts from ``config.zenoh_config`` (a JSON5 file: TLS, authentication,
-    access control) when given. A client keeps retrying its router once
-    connected (``connect/retry``), so a restarted router is rejoined.
+    access control) when given, and takes the password of user/password
+    authentication from ``config.password_file`` (ValueError if it is missing
+    or empty). A client keeps retrying its router once connected
+    (``connect/retry``), so a restarted router is rejoined.
     """
     import zenoh
 
@@ -237,6 +240,8 @@ def zenoh_config(
             "period_increase_factor": 2,
         },
     }
+    if config.password_file is not None:
+        settings["transport/auth/usrpwd/password"] = _read_password(config.password_file)
     endpoints = listen if listen is not None else config.listen
     if endpoints:
         settings["listen/endpoints"] = endpoints
@@ -245,6 +250,16 @@ def zenoh_config(
     for key, value in settings.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def _read_password(path: Path) -> str:
+    try:
+        password = path.read_text().strip()
+    except OSError as err:
+        raise ValueError(f"transport.password_file {str(path)!r}: {err.strerror}") from None
+    if not password:
+        raise ValueError(f"transport.password_file {str(path)!r} is empty")
+    return password
 
 
 def open_zenoh(

@@ -25,7 +25,7 @@ size cap, the prefix (magic, version, kind), the header size cap, the header
 JSON against a strict pydantic model of flat fields (no coercion, no unknown
 keys; its JSON parser has a nesting limit), the run id, the sender id
 (:data:`ACTOR_ID_PATTERN`, and equal to the key's last segment when given),
-the counters, each array's dtype (each field has exactly one), shape (against
+the counters (int64), each array's dtype (each field has exactly one), shape (against
 the receiver's :class:`TransitionSpec` or weights manifest), byte count
 (shape times item size) and place, then the frame's length and padding. Only
 then are the arrays made (read-only, zero-copy ``np.frombuffer`` views of the
@@ -67,6 +67,7 @@ __all__ = [
     "ACTOR_ID_PATTERN",
     "ALIGNMENT",
     "MAGIC",
+    "MAX_COUNTER",
     "QUATERNION_TOLERANCE",
     "Kind",
     "Limits",
@@ -377,9 +378,15 @@ def _check_sender(what: str, got: str, key: str | None) -> None:
         raise WireError(Reason.BAD_ACTOR_ID, f"{what} {got!r} sent on the key of {key!r}")
 
 
+#: Largest counter (seq, version, incarnation, step) a frame may carry: an int64.
+MAX_COUNTER = 2**63 - 1
+
+
 def _check_counter(name: str, value: int, minimum: int) -> None:
-    if value < minimum:
-        raise WireError(Reason.BAD_VALUE, f"{name} must be >= {minimum}, got {value}")
+    if not minimum <= value <= MAX_COUNTER:
+        raise WireError(
+            Reason.BAD_VALUE, f"{name} must be in [{minimum}, 2**63 - 1], got {value}"
+        )
 
 
 def _entries(header: Any, names: Sequence[str]) -> dict[str, _Array]:
@@ -511,7 +518,7 @@ def decode_transitions(
     if len(reward) != 2 or min(reward) < 1:
         raise WireError(Reason.BAD_SHAPE, f"array 'reward' must be (T, E) >= 1, got {reward}")
     k = entries["episode_return"].shape
-    if len(k) != 1:
+    if len(k) != 1 or k[0] < 0:
         raise WireError(Reason.BAD_SHAPE, f"array 'episode_return' must be (K,), got {k}")
     obs = (*reward, *spec.obs_shape)
     expect = {
@@ -648,7 +655,7 @@ def decode_episodes(
     _check_counter("policy_version", h.policy_version, -1)
     _check_counter("incarnation", h.incarnation, 0)
     k = _entries(h, _REPORT_NAMES)["returns"].shape
-    if len(k) != 1:
+    if len(k) != 1 or k[0] < 0:
         raise WireError(Reason.BAD_SHAPE, f"array 'returns' must be (K,), got {k}")
     expect = {
         "returns": ("float64", k),
