@@ -215,6 +215,11 @@ def _certificates(hosts: Sequence[str], days: int) -> tuple[bytes, bytes, bytes]
     now = datetime.datetime.now(datetime.UTC)
     # A few minutes back: clocks of the hosts in a run need not agree to the second.
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
+    signs_certificates = x509.KeyUsage(
+        digital_signature=True, content_commitment=False, key_encipherment=False,
+        data_encipherment=False, key_agreement=False, key_cert_sign=True, crl_sign=True,
+        encipher_only=False, decipher_only=False,
+    )  # fmt: skip
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "bpp run CA")])
     ca = (
@@ -226,14 +231,7 @@ def _certificates(hosts: Sequence[str], days: int) -> tuple[bytes, bytes, bytes]
         .not_valid_before(start)
         .not_valid_after(end)
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=True, content_commitment=False, key_encipherment=False,
-                data_encipherment=False, key_agreement=False, key_cert_sign=True, crl_sign=True,
-                encipher_only=False, decipher_only=False,
-            ),
-            critical=True,
-        )  # fmt: skip
+        .add_extension(signs_certificates, critical=True)
         .sign(ca_key, hashes.SHA256())
     )
     names: list[x509.GeneralName] = []
@@ -260,9 +258,7 @@ def _certificates(hosts: Sequence[str], days: int) -> tuple[bytes, bytes, bytes]
     return (
         ca.public_bytes(pem),
         cert.public_bytes(pem),
-        key.private_bytes(
-            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
-        ),
+        key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
     )
 
 
@@ -300,7 +296,9 @@ def write_secrets(
 
 
 def write_configs(
-    directory: Path | str, run_id: str = "*", config_directory: Path | str | None = None,
+    directory: Path | str,
+    run_id: str = "*",
+    config_directory: Path | str | None = None,
     mode: int = 0o644,
 ) -> None:
     """Write ``router.json5`` and ``<role>.json5`` (no secrets in them) into ``directory``,
@@ -350,7 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"wrote the run's CA, router certificate, passwords and Zenoh configs to {files.directory}")
+    print(f"wrote the CA, router certificate, passwords and Zenoh configs to {files.directory}")
     return 0
 
 
