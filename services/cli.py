@@ -280,6 +280,12 @@ def _add_launch(commands: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help=f"the router's endpoint, tcp/HOST:PORT (default {DEFAULT_ROUTER})",
     )
+    launch.add_argument(
+        "--secure",
+        action="store_true",
+        help="make a CA, certificates and passwords for the run and use them: TLS on the "
+        "router's port, user/password authentication and access control (docs/security.md)",
+    )
     _add_resume_arguments(launch)
 
 
@@ -297,6 +303,7 @@ def _run_launch(args: argparse.Namespace) -> int:
             router=args.router,
             resume=args.resume,
             overwrite=args.overwrite,
+            secure=args.secure,
         )
     except LaunchError as err:
         print(f"bpp: error: {err}", file=sys.stderr)

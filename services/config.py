@@ -139,11 +139,11 @@ class TransportConfig(BaseModel):
         description="A Zenoh JSON5 config file to start from (TLS, authentication, ACL); the "
         "fields above are applied on top of it.",
     )
-    password_file: Path | None = Field(
+    credentials_file: Path | None = Field(
         None,
-        description="A file holding this service's Zenoh password (user/password "
-        "authentication; the username is in zenoh_config). Read when the session opens, so "
-        "no config file holds the password.",
+        description="A file holding this service's Zenoh credentials as one 'user:password' "
+        "line (user/password authentication), read when the session opens, so that no config "
+        "holds the password.",
     )
     max_message_bytes: int = Field(
         64 * 2**20, ge=1024, description="Largest message a receiver decodes; larger are rejected."

@@ -23,6 +23,10 @@
   graces (3, 8 and 2.5 s) all within 15 s. A second Ctrl-C skips the
   remaining graces.
 
+With ``secure`` (``bpp launch --secure``) the run gets its own CA, router
+certificate, passwords and access control first (:mod:`services.secure`), and
+every link is TLS.
+
 Exit status (:attr:`LaunchResult.status`): 0 when the learner finished or the
 launcher was stopped by a signal, 1 when the learner or the router failed.
 Every process is signalled through its own process group (its pid), never by
@@ -49,6 +53,8 @@ from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 from tqdm import tqdm
 
+from services.secure import SecureFiles, write_secrets
+
 if TYPE_CHECKING:  # the launcher itself needs no torch
     from services.config import RunConfig
 
@@ -65,6 +71,7 @@ __all__ = [
     "launch",
     "parse_endpoint",
     "restart_delay",
+    "secure_directory",
 ]
 
 #: The router endpoint ``bpp launch`` uses unless ``--router`` says otherwise.
@@ -588,6 +595,7 @@ def build_specs(
     resume: bool = False,
     overwrite: bool = False,
     python: str = sys.executable,
+    secure: SecureFiles | None = None,
 ) -> tuple[ChildSpec, ChildSpec, list[ChildSpec]]:
     """The router, learner and actor commands of a launch (``python -m services.cli ...``).
 
@@ -595,36 +603,63 @@ def build_specs(
     then ``progress=false`` (the launcher draws the bar) and a client
     transport to ``router``; ``--resume`` and ``--overwrite`` go to the learner only. Actors
     have indices ``0..actors-1``; with ``eval_actor`` one more, ``--eval``,
-    at index ``actors``, with role ``eval``.
+    at index ``actors``, with role ``eval``. With ``secure`` (:mod:`services.secure`)
+    every link is TLS on ``router``'s host and port, the router checks passwords and
+    its access control, and each child gets its role's Zenoh config and password file.
     """
     if actors < 1:
         raise LaunchError(f"--actors must be at least 1, got {actors}")
     if resume and overwrite:
         raise LaunchError("--resume and --overwrite exclude each other")
     parse_endpoint(router)
+    endpoint = router if secure is None else "tls/" + router.partition("/")[2]
     cli = (python, "-m", "services.cli")
     sets: list[str] = []
     for item in (
         *overrides,
         "progress=false",
         "transport.mode=client",
-        f"transport.connect={json.dumps([router])}",
+        f"transport.connect={json.dumps([endpoint])}",
     ):
         sets += ["--set", item]
     common = ("--config", config_path, *sets)
-    router_spec = ChildSpec("router", (*cli, "router", "--listen", router))
+    router_argv = (*cli, "router", "--listen", endpoint)
+    if secure is not None:
+        router_argv += ("--zenoh-config", str(secure.router_config))
+    router_spec = ChildSpec("router", router_argv)
+    learner_common = (*common, *_credentials(secure, "learner"))
+    actor_common = (*common, *_credentials(secure, "actor"))
     mode = ("--resume",) if resume else ("--overwrite",) if overwrite else ()
     # An eval actor takes over the periodic evaluations (the learner keeps the final one).
     periodic = ("--set", "learner.evaluate=false") if eval_actor else ()
-    learner_spec = ChildSpec("learner", (*cli, "learner", *common, *periodic, *mode))
+    learner_spec = ChildSpec("learner", (*cli, "learner", *learner_common, *periodic, *mode))
     actor_specs = [
-        ChildSpec(f"actor{i}", (*cli, "actor", *common, "--index", str(i))) for i in range(actors)
+        ChildSpec(f"actor{i}", (*cli, "actor", *actor_common, "--index", str(i)))
+        for i in range(actors)
     ]
     if eval_actor:
         actor_specs.append(
-            ChildSpec("eval", (*cli, "actor", *common, "--index", str(actors), "--eval"))
+            ChildSpec("eval", (*cli, "actor", *actor_common, "--index", str(actors), "--eval"))
         )
     return router_spec, learner_spec, actor_specs
+
+
+def _credentials(secure: SecureFiles | None, role: str) -> tuple[str, ...]:
+    """``--set`` items that give a child ``role``'s Zenoh config and credentials file."""
+    if secure is None:
+        return ()
+    config, credentials = secure.client_config(role), secure.credentials_file(role)
+    return (
+        "--set", f"transport.zenoh_config={json.dumps(str(config))}",
+        "--set", f"transport.credentials_file={json.dumps(str(credentials))}",
+    )  # fmt: skip
+
+
+def secure_directory(config: RunConfig) -> Path:
+    """Where ``bpp launch --secure`` writes a run's certificates and passwords:
+    ``output_dir/.secure/<run_id>``, outside the run directory, which ``--overwrite`` empties
+    while the services still read these files."""
+    return config.output_dir / ".secure" / config.run_id
 
 
 def launch(
@@ -637,8 +672,13 @@ def launch(
     router: str = DEFAULT_ROUTER,
     resume: bool = False,
     overwrite: bool = False,
+    secure: bool = False,
 ) -> LaunchResult:
     """Run ``config`` as a router, a learner and ``actors`` actors; see :class:`Launcher`.
+
+    ``secure``: first make a new CA, router certificate, passwords and access control for
+    the run in :func:`secure_directory` (:func:`services.secure.write_secrets`), and run
+    every link over TLS with them (see :func:`build_specs`).
 
     ``config`` is the config the children will load from ``config_path`` and
     ``overrides`` (the same environment too); it supplies the restart policy
@@ -651,6 +691,11 @@ def launch(
     if config.algo == "ppo" and config.ppo.rollout_samples is None:
         per_actor = config.ppo.n_steps * config.env.num_envs
         overrides.append(f"ppo.rollout_samples={actors * per_actor}")
+    files = None
+    if secure:
+        host, _ = parse_endpoint(router)
+        hosts = list(dict.fromkeys((host, "localhost", "127.0.0.1")))
+        files = write_secrets(secure_directory(config), config.run_id, hosts)
     router_spec, learner_spec, actor_specs = build_specs(
         config_path,
         overrides,
@@ -659,6 +704,7 @@ def launch(
         router=router,
         resume=resume,
         overwrite=overwrite,
+        secure=files,
     )
     launcher = Launcher(
         router_spec,
@@ -671,4 +717,10 @@ def launch(
         total_steps=config.total_steps,
         progress=config.progress,
     )
+    if files is not None:
+        launcher.log(
+            f"TLS, passwords and access control of this run in {files.directory}; a dashboard "
+            f"connects with transport.zenoh_config={files.client_config('dashboard')} and "
+            f"transport.credentials_file={files.credentials_file('dashboard')}"
+        )
     return launcher.run()

@@ -2,28 +2,34 @@
 
 :func:`write_secrets` writes, into one directory (mode 0700, every file 0600)::
 
-    ca.pem                     the run's CA certificate (clients trust only it)
+    ca.pem                     the run's CA certificate (every party trusts only it)
     router.pem, router.key     the router's TLS certificate (signed by the CA) and key
+    <role>.pem, <role>.key     each role's client certificate (common name: the role) and key
     users.txt                  the router's user:password dictionary, one line per role
-    <role>.password            each role's password (learner, actor, dashboard)
-    router.json5               the router's Zenoh config: TLS listener, authentication, ACL
-    <role>.json5               a client's Zenoh config: TLS trusting ``ca.pem``, its username
+    <role>.credentials         each role's own "user:password" line
+    router.json5               the router's Zenoh config: TLS listener, mTLS, usrpwd, ACL
+    <role>.json5               a client's Zenoh config: TLS trusting ``ca.pem``, its certificate
 
-The CA's own key is not kept: nothing signs after the files are made, so a
-leaked directory cannot mint more certificates.
+for the roles :data:`ROLES` (learner, actor, dashboard). The CA's own key is
+not kept: nothing signs after the files are made, so a leaked directory cannot
+mint more certificates.
 
 A service of role ``r`` connects to the router's ``tls/HOST:PORT`` endpoint
-with ``transport.zenoh_config = r.json5`` and ``transport.password_file =
-r.password``: :func:`services.transport.zenoh_config` reads the password into
-the session's config, so no config file holds one.
+with ``transport.zenoh_config = r.json5`` and ``transport.credentials_file =
+r.credentials``: :func:`services.transport.zenoh_config` reads the user and
+password into the session's config, so no config file holds a password. The
+router refuses a client without a certificate of the run's CA (mutual TLS),
+without credentials, or with a wrong password.
 
 **Access control** (:func:`access_control`) runs in the router with
 ``default_permission: "deny"``; each role's subject is its username. Zenoh
 checks a message twice: *ingress* as it enters the router from a client, and
 *egress* as the router delivers it to a client, against that client's own
 subject. So a role that subscribes to a key needs ``put`` on it allowed in the
-egress flow (what it may receive), and one that answers queries needs
-``query`` in egress. What each role may do (``<run>`` is the run id, ``*``
+egress flow (what it may receive), one that answers queries needs ``query``
+in egress, and one that publishes needs the matching subscribers'
+declarations (``declare_subscriber`` in egress): without them a Zenoh client
+stops sending after its first put, as it believes nobody listens. What each role may do (``<run>`` is the run id, ``*``
 for any run) is :data:`ROLE_RULES`:
 
 =========  ====================================================================
@@ -35,9 +41,10 @@ dashboard  subscribe to (and query) everything of the run; put nothing
 =========  ====================================================================
 
 Each role also holds a liveliness token under ``alive/<role>/`` and may watch
-``alive/**``. Anyone else, including a client without credentials, is refused
-at connect (authentication), and a role's message outside its rules is
-dropped by the router: an actor's forged weights never reach the other actors.
+``alive/**``. A subject is a username *and* a certificate common name, so a
+role needs both its password and its certificate. A role's message outside its
+rules is dropped by the router: an actor's forged weights never reach the
+other actors.
 """
 
 from __future__ import annotations
@@ -75,7 +82,8 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "learner": {
         "put": (("weights", "acks/learner", "metrics/learner"),
                 ("transitions/*", "episodes/*", "eval/*")),
-        "declare_subscriber": (("transitions/*", "episodes/*", "eval/*"), ()),
+        "declare_subscriber": (("transitions/*", "episodes/*", "eval/*"),
+                               ("weights", "acks/learner", "metrics/learner")),
         "declare_queryable": (("weights/latest",), ()),
         "query": ((), ("weights/latest",)),
         "reply": (("weights/latest",), ()),
@@ -86,7 +94,9 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "actor": {
         "put": (("transitions/*", "episodes/*", "eval/*", "metrics/actor$*"),
                 ("weights", "acks/learner")),
-        "declare_subscriber": (("weights", "acks/*"), ()),
+        "declare_subscriber": (("weights", "acks/*"),
+                               ("transitions/*", "episodes/*", "eval/*", "metrics/actor$*")),
+        "declare_queryable": ((), ("weights/latest",)),
         "query": (("weights/latest",), ()),
         "reply": ((), ("weights/latest",)),
         "liveliness_token": (("alive/actor/*",), ()),
@@ -94,6 +104,7 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "dashboard": {
         "put": ((), ("**",)),
         "declare_subscriber": (("**",), ()),
+        "declare_queryable": ((), ("weights/latest",)),
         "query": (("weights/latest",), ()),
         "reply": ((), ("weights/latest",)),
         "liveliness_token": (("alive/dashboard/*",), ("alive/**",)),
@@ -131,7 +142,9 @@ def access_control(run_id: str = "*") -> dict[str, Any]:
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": [{"id": role, "usernames": [role]} for role in ROLE_RULES],
+        "subjects": [
+            {"id": role, "usernames": [role], "cert_common_names": [role]} for role in ROLE_RULES
+        ],
         "policies": policies,
     }
 
@@ -146,6 +159,7 @@ def router_config(directory: Path | str, run_id: str = "*") -> dict[str, Any]:
                     "root_ca_certificate": str(d / "ca.pem"),
                     "listen_certificate": str(d / "router.pem"),
                     "listen_private_key": str(d / "router.key"),
+                    "enable_mtls": True,
                 }
             },
             "auth": {"usrpwd": {"dictionary_file": str(d / "users.txt")}},
@@ -155,15 +169,17 @@ def router_config(directory: Path | str, run_id: str = "*") -> dict[str, Any]:
 
 
 def client_config(role: str, directory: Path | str) -> dict[str, Any]:
-    """The Zenoh config of a ``role`` client: its username, and TLS that trusts only
-    ``directory/ca.pem`` (the password comes from ``transport.password_file``)."""
+    """The Zenoh config of a ``role`` client: TLS that trusts only ``directory/ca.pem``, with
+    the role's certificate (credentials come from ``transport.credentials_file``)."""
     _check_role(role)
-    return {
-        "transport": {
-            "link": {"tls": {"root_ca_certificate": str(Path(directory) / "ca.pem")}},
-            "auth": {"usrpwd": {"user": role}},
-        }
+    d = Path(directory)
+    tls = {
+        "root_ca_certificate": str(d / "ca.pem"),
+        "connect_certificate": str(d / f"{role}.pem"),
+        "connect_private_key": str(d / f"{role}.key"),
+        "enable_mtls": True,
     }
+    return {"transport": {"link": {"tls": tls}}}
 
 
 def _check_role(role: str) -> None:
@@ -190,10 +206,10 @@ class SecureFiles:
         _check_role(role)
         return self.directory / f"{role}.json5"
 
-    def password_file(self, role: str) -> Path:
-        """The file holding ``role``'s password."""
+    def credentials_file(self, role: str) -> Path:
+        """The file holding ``role``'s ``user:password`` line."""
         _check_role(role)
-        return self.directory / f"{role}.password"
+        return self.directory / f"{role}.credentials"
 
 
 def _write(path: Path, data: bytes, mode: int = _FILE_MODE) -> None:
@@ -205,8 +221,9 @@ def _write(path: Path, data: bytes, mode: int = _FILE_MODE) -> None:
         f.write(data)
 
 
-def _certificates(hosts: Sequence[str], days: int) -> tuple[bytes, bytes, bytes]:
-    """``(CA certificate, router certificate, router key)`` in PEM; the router's names ``hosts``."""
+def _certificates(hosts: Sequence[str], days: int) -> dict[str, tuple[bytes, bytes | None]]:
+    """PEM ``{name: (certificate, key)}``: the CA (no key kept), the router for ``hosts``, and
+    one client certificate per role (common name: the role)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -215,6 +232,7 @@ def _certificates(hosts: Sequence[str], days: int) -> tuple[bytes, bytes, bytes]
     now = datetime.datetime.now(datetime.UTC)
     # A few minutes back: clocks of the hosts in a run need not agree to the second.
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
+    pem = serialization.Encoding.PEM
     signs_certificates = x509.KeyUsage(
         digital_signature=True, content_commitment=False, key_encipherment=False,
         data_encipherment=False, key_agreement=False, key_cert_sign=True, crl_sign=True,
@@ -234,32 +252,38 @@ def _certificates(hosts: Sequence[str], days: int) -> tuple[bytes, bytes, bytes]
         .add_extension(signs_certificates, critical=True)
         .sign(ca_key, hashes.SHA256())
     )
+    out: dict[str, tuple[bytes, bytes | None]] = {"ca": (ca.public_bytes(pem), None)}
+
+    def leaf(name: str, usage: x509.ObjectIdentifier, sans: list[x509.GeneralName]) -> None:
+        key = ec.generate_private_key(ec.SECP256R1())
+        builder = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+        )
+        if sans:
+            builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        key_pem = key.private_bytes(
+            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
+        out[name] = (builder.sign(ca_key, hashes.SHA256()).public_bytes(pem), key_pem)
+
     names: list[x509.GeneralName] = []
     for host in hosts:
         try:
             names.append(x509.IPAddress(ipaddress.ip_address(host)))
         except ValueError:
             names.append(x509.DNSName(host))
-    key = ec.generate_private_key(ec.SECP256R1())
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "router")]))
-        .issuer_name(ca_name)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(start)
-        .not_valid_after(end)
-        .add_extension(x509.SubjectAlternativeName(names), critical=False)
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-        .sign(ca_key, hashes.SHA256())
-    )
-    pem = serialization.Encoding.PEM
-    return (
-        ca.public_bytes(pem),
-        cert.public_bytes(pem),
-        key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
-    )
+    leaf("router", ExtendedKeyUsageOID.SERVER_AUTH, names)
+    for role in ROLES:
+        leaf(role, ExtendedKeyUsageOID.CLIENT_AUTH, [])
+    return out
 
 
 def write_secrets(
@@ -283,14 +307,14 @@ def write_secrets(
     d = Path(directory)
     d.mkdir(mode=_DIR_MODE, parents=True, exist_ok=True)
     d.chmod(_DIR_MODE)
-    ca, cert, key = _certificates(hosts, days)
-    _write(d / "ca.pem", ca)
-    _write(d / "router.pem", cert)
-    _write(d / "router.key", key)
-    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
-    _write(d / "users.txt", "".join(f"{r}:{p}\n" for r, p in passwords.items()).encode())
-    for role, password in passwords.items():
-        _write(d / f"{role}.password", password.encode())
+    for name, (cert, key) in _certificates(hosts, days).items():
+        _write(d / f"{name}.pem", cert)
+        if key is not None:
+            _write(d / f"{name}.key", key)
+    lines = {role: f"{role}:{secrets.token_urlsafe(24)}\n" for role in ROLES}
+    _write(d / "users.txt", "".join(lines.values()).encode())
+    for role, line in lines.items():
+        _write(d / f"{role}.credentials", line.encode())
     write_configs(d, run_id, config_directory, mode=_FILE_MODE)
     return SecureFiles(d)
 

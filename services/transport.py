@@ -55,6 +55,7 @@ __all__ = [
     "Transport",
     "ZenohTransport",
     "open_zenoh",
+    "read_credentials",
     "zenoh_config",
 ]
 
@@ -216,10 +217,11 @@ def zenoh_config(
     """The ``zenoh.Config`` of ``config`` (``mode``/``listen`` override it, for a router).
 
     Starts from ``config.zenoh_config`` (a JSON5 file: TLS, authentication,
-    access control) when given, and takes the password of user/password
-    authentication from ``config.password_file`` (ValueError if it is missing
-    or empty). A client keeps retrying its router once connected
-    (``connect/retry``), so a restarted router is rejoined.
+    access control) when given, and the user and password of user/password
+    authentication from ``config.credentials_file`` (one ``user:password``
+    line; ValueError if it is missing or malformed). A client keeps retrying
+    its router once connected (``connect/retry``), so a restarted router is
+    rejoined.
     """
     import zenoh
 
@@ -240,8 +242,10 @@ def zenoh_config(
             "period_increase_factor": 2,
         },
     }
-    if config.password_file is not None:
-        settings["transport/auth/usrpwd/password"] = _read_password(config.password_file)
+    if config.credentials_file is not None:
+        user, password = read_credentials(config.credentials_file)
+        settings["transport/auth/usrpwd/user"] = user
+        settings["transport/auth/usrpwd/password"] = password
     endpoints = listen if listen is not None else config.listen
     if endpoints:
         settings["listen/endpoints"] = endpoints
@@ -252,14 +256,19 @@ def zenoh_config(
     return conf
 
 
-def _read_password(path: Path) -> str:
+def read_credentials(path: Path) -> tuple[str, str]:
+    """``(user, password)`` from a file of one ``user:password`` line (the format of a Zenoh
+    router's ``usrpwd`` dictionary); ValueError naming the file if it is not that."""
     try:
-        password = path.read_text().strip()
+        line = path.read_text().strip()
     except OSError as err:
-        raise ValueError(f"transport.password_file {str(path)!r}: {err.strerror}") from None
-    if not password:
-        raise ValueError(f"transport.password_file {str(path)!r} is empty")
-    return password
+        raise ValueError(f"transport.credentials_file {str(path)!r}: {err.strerror}") from None
+    user, sep, password = line.partition(":")
+    if not (sep and user and password) or "\n" in line:
+        raise ValueError(
+            f"transport.credentials_file {str(path)!r} must hold one line 'user:password'"
+        )
+    return user, password
 
 
 def open_zenoh(

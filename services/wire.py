@@ -384,9 +384,7 @@ MAX_COUNTER = 2**63 - 1
 
 def _check_counter(name: str, value: int, minimum: int) -> None:
     if not minimum <= value <= MAX_COUNTER:
-        raise WireError(
-            Reason.BAD_VALUE, f"{name} must be in [{minimum}, 2**63 - 1], got {value}"
-        )
+        raise WireError(Reason.BAD_VALUE, f"{name} must be in [{minimum}, 2**63 - 1], got {value}")
 
 
 def _entries(header: Any, names: Sequence[str]) -> dict[str, _Array]:
