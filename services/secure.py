@@ -27,10 +27,12 @@ checks a message twice: *ingress* as it enters the router from a client, and
 *egress* as the router delivers it to a client, against that client's own
 subject. So a role that subscribes to a key needs ``put`` on it allowed in the
 egress flow (what it may receive), one that answers queries needs ``query``
-in egress, and one that publishes needs the matching subscribers'
-declarations (``declare_subscriber`` in egress): without them a Zenoh client
-stops sending after its first put, as it believes nobody listens. What each role may do (``<run>`` is the run id, ``*``
-for any run) is :data:`ROLE_RULES`:
+in egress, and one that publishes needs to hear of its subscribers
+(``declare_subscriber`` in egress, for any key of the run: a subscription to
+``metrics/*`` is not within a rule for ``metrics/learner``); without that a
+Zenoh client stops sending after its first put, as it believes nobody listens.
+What each role may do (``<run>`` is the run id, ``*`` for any run) is
+:data:`ROLE_RULES`:
 
 =========  ====================================================================
 learner    put weights, ``acks/learner``, ``metrics/learner``; answer queries on
@@ -82,8 +84,7 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "learner": {
         "put": (("weights", "acks/learner", "metrics/learner"),
                 ("transitions/*", "episodes/*", "eval/*")),
-        "declare_subscriber": (("transitions/*", "episodes/*", "eval/*"),
-                               ("weights", "acks/learner", "metrics/learner")),
+        "declare_subscriber": (("transitions/*", "episodes/*", "eval/*"), ("**",)),
         "declare_queryable": (("weights/latest",), ()),
         "query": ((), ("weights/latest",)),
         "reply": (("weights/latest",), ()),
@@ -94,8 +95,7 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "actor": {
         "put": (("transitions/*", "episodes/*", "eval/*", "metrics/actor$*"),
                 ("weights", "acks/learner")),
-        "declare_subscriber": (("weights", "acks/*"),
-                               ("transitions/*", "episodes/*", "eval/*", "metrics/actor$*")),
+        "declare_subscriber": (("weights", "acks/*"), ("**",)),
         "declare_queryable": ((), ("weights/latest",)),
         "query": (("weights/latest",), ()),
         "reply": ((), ("weights/latest",)),
