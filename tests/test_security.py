@@ -1,0 +1,247 @@
+"""Zenoh security on loopback: a run's TLS certificates, passwords and access control.
+
+A router with the files of :func:`services.secure.write_secrets` runs in this
+process on a free port; clients connect as the services do
+(:func:`services.transport.open_zenoh`), as the roles or as strangers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+x509 = pytest.importorskip("cryptography.x509", reason="cryptography is not installed")
+
+from services.config import TransportConfig  # noqa: E402
+from services.secure import ROLES, SecureFiles, write_configs, write_secrets  # noqa: E402
+from services.transport import ZenohTransport, open_zenoh, read_credentials  # noqa: E402
+from services.transport import zenoh_config as make_zenoh_config  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+RUN = "sec"
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> SecureFiles:
+    return write_secrets(tmp_path_factory.mktemp("secure") / "run", RUN)
+
+
+@pytest.fixture(scope="module")
+def stranger_files(tmp_path_factory) -> SecureFiles:
+    """Another run's CA, certificates and passwords."""
+    return write_secrets(tmp_path_factory.mktemp("secure") / "other", RUN)
+
+
+@pytest.fixture
+def router(files, free_port):
+    endpoint = f"tls/127.0.0.1:{free_port}"
+    config = TransportConfig(zenoh_config=files.router_config)
+    session = zenoh.open(make_zenoh_config(config, mode="router", listen=[endpoint]))
+    yield endpoint
+    session.close()
+
+
+def role_config(endpoint: str, files: SecureFiles, role: str, credentials=None) -> TransportConfig:
+    return TransportConfig(
+        connect=[endpoint],
+        zenoh_config=files.client_config(role),
+        credentials_file=credentials or files.credentials_file(role),
+    )
+
+
+def wait_until(predicate, timeout_s=5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+# ---- the files ---------------------------------------------------------------------------
+def test_secrets_are_private_and_the_certificates_chain_to_the_run_ca(files, stranger_files):
+    d = files.directory
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    names = sorted(p.name for p in d.iterdir())
+    assert names == sorted(
+        ["ca.pem", "router.pem", "router.key", "users.txt", "router.json5"]
+        + [f"{r}.{ext}" for r in ROLES for ext in ("pem", "key", "credentials", "json5")]
+    )
+    for p in d.iterdir():
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600, p.name
+    ca = x509.load_pem_x509_certificate(files.ca.read_bytes())
+    other_ca = x509.load_pem_x509_certificate(stranger_files.ca.read_bytes())
+    for name in ("router", *ROLES):
+        cert = x509.load_pem_x509_certificate((d / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        with pytest.raises(Exception):  # noqa: B017 (cryptography raises InvalidSignature etc.)
+            cert.verify_directly_issued_by(other_ca)
+        cn = cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value
+        assert cn == name
+    router_cert = x509.load_pem_x509_certificate((d / "router.pem").read_bytes())
+    sans = router_cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "localhost" in sans.get_values_for_type(x509.DNSName)
+    assert [str(a) for a in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+    # One user:password line per role; the router's dictionary holds them all; no config does.
+    lines = [files.credentials_file(r).read_text().strip() for r in ROLES]
+    assert [read_credentials(files.credentials_file(r))[0] for r in ROLES] == list(ROLES)
+    assert (d / "users.txt").read_text().split() == lines
+    passwords = [line.partition(":")[2] for line in lines]
+    assert len(set(passwords)) == len(ROLES) and min(len(p) for p in passwords) >= 24
+    other = [stranger_files.credentials_file(r).read_text() for r in ROLES]
+    assert not set(lines) & {o.strip() for o in other}
+    for config in (files.router_config, *(files.client_config(r) for r in ROLES)):
+        text = config.read_text()
+        assert not any(p in text for p in passwords)
+        zenoh.Config.from_file(str(config))  # zenoh reads it
+
+
+def test_deploy_configs_are_the_generated_ones(tmp_path):
+    """deploy/zenoh/ is ``python -m services.secure deploy/zenoh --configs-only``'s output."""
+    write_configs(tmp_path, "*", "/run/secrets/bpp")
+    deploy = ROOT / "deploy" / "zenoh"
+    assert sorted(p.name for p in deploy.glob("*.json5")) == sorted(
+        p.name for p in tmp_path.iterdir()
+    )
+    for p in tmp_path.iterdir():
+        assert (deploy / p.name).read_text() == p.read_text(), p.name
+    acl = json.loads((deploy / "router.json5").read_text().split("\n", 1)[1])["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+
+
+def test_credentials_file_must_be_one_user_password_line(tmp_path):
+    path = tmp_path / "c"
+    for text in ("", "nopassword", ":pw", "user:", "a:b\nc:d"):
+        path.write_text(text)
+        with pytest.raises(ValueError, match="user:password"):
+            read_credentials(path)
+    path.write_text("actor:s3:cret\n")
+    assert read_credentials(path) == ("actor", "s3:cret")
+    with pytest.raises(ValueError, match="No such file"):
+        read_credentials(tmp_path / "absent")
+
+
+# ---- who may connect ------------------------------------------------------------------------
+def test_the_roles_connect_over_tls(router, files):
+    for role in ROLES:
+        session = open_zenoh(role_config(router, files, role), deadline_s=10)
+        assert session.info.routers_zid()  # the TLS link to the router is up
+        session.close()
+
+
+@pytest.mark.parametrize(
+    "who", ["no TLS config", "no credentials", "wrong password", "another run's CA"]
+)
+def test_strangers_cannot_connect(router, files, stranger_files, who):
+    if who == "no TLS config":
+        config = TransportConfig(connect=[router], credentials_file=files.credentials_file("actor"))
+    elif who == "no credentials":
+        config = TransportConfig(connect=[router], zenoh_config=files.client_config("actor"))
+    elif who == "wrong password":
+        config = role_config(router, files, "actor", stranger_files.credentials_file("actor"))
+    else:  # another run's certificate, with this run's password
+        config = role_config(router, stranger_files, "actor", files.credentials_file("actor"))
+    with pytest.raises(ConnectionError, match="no Zenoh router"):
+        open_zenoh(config, deadline_s=1.5)
+
+
+# ---- what each role may do -------------------------------------------------------------------
+def test_access_control_per_role(router, files):
+    def join(role: str) -> ZenohTransport:
+        return ZenohTransport.open(RUN, role_config(router, files, role), deadline_s=10)
+
+    learner, actor, other_actor, dashboard = (
+        join(r) for r in ("learner", "actor", "actor", "dashboard")
+    )
+    try:
+        transitions, weights, seen = [], [], {"transitions": [], "metrics": [], "weights": []}
+        learner.subscribe("transitions", lambda src, p: transitions.append(p))
+        other_actor.subscribe_weights(weights.append)
+        dashboard.subscribe("transitions", lambda src, p: seen["transitions"].append(p))
+        dashboard.subscribe("metrics", lambda src, p: seen["metrics"].append((src, p)))
+        dashboard.subscribe_weights(seen["weights"].append)
+        time.sleep(0.5)  # the subscriptions reach the router
+
+        # An actor's weights are dropped at the router, and its queryable never answers.
+        actor.publish_weights(b"forged by an actor")
+        assert other_actor.fetch_weights(timeout_s=1.0) is None
+        learner.publish_weights(b"genuine")
+        # Actors may not speak for the learner; the dashboard may not publish at all.
+        actor.put("metrics", "learner", b"forged learner metrics")
+        actor.put("acks", "learner", b"forged acks")
+        dashboard.put("transitions", "actor0", b"forged by the dashboard")
+        dashboard.put("metrics", "dashboard", b"dashboard metrics")
+        actor.put("transitions", "actor0", b"real")
+        actor.put("metrics", "actor0", b"actor metrics")
+        learner.put("metrics", "learner", b"learner metrics")
+
+        assert wait_until(lambda: transitions and weights and len(seen["metrics"]) >= 2)
+        time.sleep(0.3)  # anything forged would have arrived by now
+        assert transitions == [b"real"]
+        assert weights == [b"genuine"]
+        assert other_actor.fetch_weights(timeout_s=2.0) == b"genuine"
+        assert dashboard.fetch_weights(timeout_s=2.0) == b"genuine"
+        assert seen["weights"] == [b"genuine"]
+        assert sorted(seen["metrics"]) == [
+            ("actor0", b"actor metrics"),
+            ("dashboard", b"dashboard metrics"),  # its own, delivered locally only
+            ("learner", b"learner metrics"),
+        ]
+        # The dashboard's own subscriber sees its own put (local); the learner did not.
+        assert sorted(seen["transitions"]) == [b"forged by the dashboard", b"real"]
+    finally:
+        for t in (dashboard, other_actor, actor, learner):
+            t.close()
+
+
+# ---- bpp launch --secure -----------------------------------------------------------------
+def test_secure_launch_trains(tmp_path, free_port):
+    net = {"encoder": "pointnet", "pointnet": {"conv_widths": [8], "head_widths": [8],
+           "features_dim": 8}, "hidden": [8]}  # fmt: skip
+    config = {
+        "run_id": "secure-run",
+        "seed": 1,
+        "env": {"num_envs": 4, "wahba": {"n_matches": 8}},
+        "algo": "sac",
+        "head": {"kind": "bpp_rotation"},
+        "sac": {"buffer_size": 2000, "batch_size": 16, "learning_starts": 64, "net": net},
+        "total_steps": 400,
+        "eval_every": 0,
+        "eval_episodes": 10,
+        "log_every": 100,
+        "output_dir": str(tmp_path / "runs"),
+        "actor": {"steps_per_batch": 4, "max_unconsumed": 2},
+        "learner": {"metrics_every_s": 0.5},
+    }
+    path = tmp_path / "c.yaml"
+    path.write_text(json.dumps(config))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+    args = ["launch", "--secure", "--actors", "1", "--config", str(path),
+            "--router", f"tcp/127.0.0.1:{free_port}"]  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        start_new_session=True,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "done: 400 env steps" in proc.stdout
+    secure = tmp_path / "runs" / ".secure" / "secure-run"
+    assert f"access control of this run in {secure}" in proc.stdout
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in secure.iterdir())
+    records = [json.loads(line) for line in (tmp_path / "runs" / "secure-run" / "metrics.jsonl")
+               .read_text().splitlines()]  # fmt: skip
+    train = [r for r in records if r["kind"] == "train"][-1]
+    assert train["step"] == 400 and train["version"] > 0
+    assert train["rejected_total"] == 0 and train["lost/gaps"] == 0
