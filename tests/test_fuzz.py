@@ -697,14 +697,14 @@ def test_generated_bad_frames_are_refused_and_counted_by_the_learner(net, tmp_pa
 
 
 # ---- forged weights -------------------------------------------------------------------------
+WEIGHTS_PER_MUTATION = 20
 WEIGHT_MUTATIONS = ("rename", "reshape", "drop", "extra", "non_finite", "older_incarnation",
                     "older_version", "wrong_run", "garbage", "truncated")  # fmt: skip
 
 
-@st.composite
-def forged_weights(draw, genuine: Weights):
-    """A forged weights frame, and the reason an actor must refuse it for."""
-    what = draw(st.sampled_from(WEIGHT_MUTATIONS))
+def forged_weights(draw, genuine: Weights, what: str) -> tuple[bytes, str | None]:
+    """A forged weights frame of kind ``what``, and the reason an actor must refuse it for
+    (None: whichever the decoder finds first)."""
     frame = encode_weights(genuine, RUN)
     header, body = split(frame)
     if what in ("rename", "reshape", "drop", "extra"):
@@ -744,10 +744,24 @@ def forged_weights(draw, genuine: Weights):
                     genuine.incarnation)  # fmt: skip
         return encode_weights(w, RUN), "stale"
     if what == "wrong_run":
-        return encode_weights(genuine, "other"), "wrong_run"
+        run = draw(st.from_regex(r"\A[A-Za-z0-9_-]{1,12}\Z").filter(lambda r: r != RUN))
+        return encode_weights(genuine, run), "wrong_run"
     if what == "garbage":
         return draw(st.binary(max_size=200)), None  # truncated or bad_magic
     return frame[: draw(st.integers(0, len(frame) - 1))], "truncated"
+
+
+def forge(genuine: Weights, what: str, n: int) -> list[tuple[bytes, str | None]]:
+    out: list[tuple[bytes, str | None]] = []
+
+    @settings(max_examples=n, derandomize=True, database=None, deadline=None,
+              suppress_health_check=list(HealthCheck))  # fmt: skip
+    @given(st.data())
+    def collect(data):
+        out.append(forged_weights(data.draw, genuine, what))
+
+    collect()
+    return out
 
 
 def test_forged_weights_are_refused_and_counted_by_an_actor(net, tmp_path):
@@ -767,14 +781,8 @@ def test_forged_weights_are_refused_and_counted_by_an_actor(net, tmp_path):
         policy = {k: v.clone() for k, v in actor.actor.policy.state_dict().items()}
 
         forged: list[tuple[bytes, str | None]] = []
-
-        @settings(max_examples=200, derandomize=True, database=None, deadline=None,
-                  suppress_health_check=list(HealthCheck))  # fmt: skip
-        @given(forged_weights(genuine))
-        def collect(item):
-            forged.append(item)
-
-        collect()
+        for what in WEIGHT_MUTATIONS:
+            forged += forge(genuine, what, WEIGHTS_PER_MUTATION)
         expected: collections.Counter = collections.Counter()
         for payload, reason in forged:
             if reason is None:
@@ -795,7 +803,7 @@ def test_forged_weights_are_refused_and_counted_by_an_actor(net, tmp_path):
             assert torch.equal(v, policy[k]), k
         metrics = actor.metrics()
         assert all(metrics[f"rejected_weights/{k}"] == v for k, v in expected.items())
-        print(f"\nforged weights refused by reason: {dict(sorted(expected.items()))}")
+        print(f"\n{total} forged weights refused by reason: {dict(sorted(expected.items()))}")
     finally:
         for t in (stranger, learner, actor.transport):
             t.close()
