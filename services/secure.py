@@ -22,7 +22,8 @@ router refuses a client without a certificate of the run's CA (mutual TLS),
 without credentials, or with a wrong password.
 
 **Access control** (:func:`access_control`) runs in the router with
-``default_permission: "deny"``; each role's subject is its username. Zenoh
+``default_permission: "deny"``; each role's subject is its username and its
+certificate's common name. Zenoh
 checks a message twice: *ingress* as it enters the router from a client, and
 *egress* as the router delivers it to a client, against that client's own
 subject. So a role that subscribes to a key needs ``put`` on it allowed in the
@@ -39,7 +40,7 @@ learner    put weights, ``acks/learner``, ``metrics/learner``; answer queries on
            ``weights/latest``; subscribe to transitions, episodes, eval
 actor      put transitions, episodes, eval, ``metrics/actor*``; subscribe to
            weights and acks; query ``weights/latest``
-dashboard  subscribe to (and query) everything of the run; put nothing
+dashboard  subscribe to everything of the run, query ``weights/latest``; put nothing
 =========  ====================================================================
 
 Each role also holds a liveliness token under ``alive/<role>/`` and may watch
@@ -332,8 +333,11 @@ def write_configs(
     configs = {"router": router_config(where, run_id)}
     configs.update({role: client_config(role, where) for role in ROLES})
     for name, content in configs.items():
-        path = d / f"{name}.json5"
-        _write(path, (json.dumps(content, indent=2) + "\n").encode(), mode)
+        comment = (
+            f"// The Zenoh config of bpp's {name}, made by services/secure.py (docs/security.md)"
+        )
+        text = f"{comment}\n{json.dumps(content, indent=2)}\n"
+        _write(d / f"{name}.json5", text.encode(), mode)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -355,12 +359,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--days", type=int, default=30, help="certificate lifetime (default 30)")
     parser.add_argument(
+        "--configs-only",
+        action="store_true",
+        help="write only the Zenoh configs (no secrets in them; mode 0644), e.g. the ones in "
+        "deploy/zenoh",
+    )
+    parser.add_argument(
         "--mount",
         default=None,
         help="the directory's path where the services read it (e.g. /run/secrets/bpp in a "
         "container); default the directory itself",
     )
     args = parser.parse_args(argv)
+    if args.configs_only:
+        args.directory.mkdir(parents=True, exist_ok=True)
+        write_configs(args.directory, args.run_id, args.mount)
+        print(f"wrote the Zenoh configs to {args.directory}")
+        return 0
     try:
         files = write_secrets(
             args.directory,

@@ -129,6 +129,42 @@ def test_credentials_file_must_be_one_user_password_line(tmp_path):
         read_credentials(tmp_path / "absent")
 
 
+def test_the_command_line_writes_secrets_or_configs_only(tmp_path, capsys):
+    from services.secure import main
+
+    assert main([str(tmp_path / "s"), "--run-id", "r1", "--host", "router", "--mount", "/m"]) == 0
+    router = json.loads((tmp_path / "s" / "router.json5").read_text().split("\n", 1)[1])
+    assert router["transport"]["link"]["tls"]["listen_certificate"] == "/m/router.pem"
+    keys = {k for r in router["access_control"]["rules"] for k in r["key_exprs"]}
+    assert keys and all(k.startswith("bpp/r1/") for k in keys)
+    cert = x509.load_pem_x509_certificate((tmp_path / "s" / "router.pem").read_bytes())
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert sans.get_values_for_type(x509.DNSName) == ["router"]
+    assert main([str(tmp_path / "c"), "--configs-only"]) == 0
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == sorted(
+        f"{n}.json5" for n in ("router", *ROLES)
+    )
+    assert main([str(tmp_path / "d"), "--days", "0"]) == 2
+    assert "at least 1 day" in capsys.readouterr().err
+
+
+def test_launch_specs_give_each_role_its_files(files):
+    from services.launch import build_specs
+
+    router, learner, actors = build_specs(
+        "c.yaml", [], actors=2, eval_actor=True, router="tcp/127.0.0.1:7999", secure=files
+    )
+    assert router.argv[-4:] == ("--listen", "tls/127.0.0.1:7999", "--zenoh-config",
+                                str(files.router_config))  # fmt: skip
+    for spec, role in [(learner, "learner"), *((a, "actor") for a in actors)]:
+        argv = " ".join(spec.argv)
+        assert 'transport.connect=["tls/127.0.0.1:7999"]' in argv
+        assert f"transport.zenoh_config={json.dumps(str(files.client_config(role)))}" in argv
+        assert f"transport.credentials_file={json.dumps(str(files.credentials_file(role)))}" in argv
+    _, plain, _ = build_specs("c.yaml", [], actors=1)
+    assert "zenoh_config" not in " ".join(plain.argv) and "tcp/" in " ".join(plain.argv)
+
+
 # ---- who may connect ------------------------------------------------------------------------
 def test_the_roles_connect_over_tls(router, files):
     for role in ROLES:
