@@ -281,10 +281,13 @@ def open_zenoh(
 
     Logs "waiting for the router at <endpoint>" every ``log_every_s``. Gives
     up (ConnectionError) after ``deadline_s`` seconds (None: keep trying) or
-    once ``stop`` is set.
+    once ``stop`` is set. A config Zenoh refuses (``zenoh.ZError``) or a bad
+    ``credentials_file`` (ValueError) raises at once.
     """
     import zenoh
 
+    # A bad config file or credentials fail here, at once, not as a missing router.
+    zenoh_config(config)
     start = time.monotonic()
     last_log = -log_every_s
     delay = 0.1

@@ -189,6 +189,18 @@ def test_strangers_cannot_connect(router, files, stranger_files, who):
         open_zenoh(config, deadline_s=1.5)
 
 
+def test_bad_credentials_fail_at_once_not_as_a_missing_router(router, files, tmp_path):
+    start = time.monotonic()
+    absent = TransportConfig(connect=[router], credentials_file=tmp_path / "absent")
+    with pytest.raises(ValueError, match="credentials_file"):
+        open_zenoh(absent, deadline_s=30)
+    half = tmp_path / "half.json5"  # a username without a password: Zenoh refuses the config
+    half.write_text('{"transport": {"auth": {"usrpwd": {"user": "actor"}}}}')
+    with pytest.raises(zenoh.ZError):
+        open_zenoh(TransportConfig(connect=[router], zenoh_config=half), deadline_s=30)
+    assert time.monotonic() - start < 5
+
+
 # ---- what each role may do -------------------------------------------------------------------
 def test_access_control_per_role(router, files):
     def join(role: str) -> ZenohTransport:
