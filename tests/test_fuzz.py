@@ -50,6 +50,7 @@ from services.wire import (  # noqa: E402
     Limits,
     TransitionSpec,
     WireError,
+    decode_episodes,
     decode_transitions,
     decode_weights,
     encode_episodes,
@@ -494,6 +495,26 @@ def generate(per_mutation: int) -> list[tuple[Bad, str]]:
     for what in MUTATIONS:
         _collect(what, per_mutation, out)
     return out
+
+
+def test_counters_beyond_int64_and_negative_episode_counts_are_refused():
+    header, body = split(encode_transitions(valid_batch(0), RUN))
+    for field, value in (("seq", 2**63), ("incarnation", 10**40), ("policy_version", 2**63)):
+        with pytest.raises(WireError, match=f"bad_value: {field} must be in"):
+            decode_transitions(join({**header, field: value}, body), RUN, SPEC, LIMITS)
+    edge = join({**header, "seq": 2**63 - 1}, body)
+    assert decode_transitions(edge, RUN, SPEC, LIMITS).seq == 2**63 - 1
+    report = EpisodeReport(
+        actor_id="actor0", kind="eval", step=1, policy_version=0, incarnation=0,
+        returns=np.zeros(1), lengths=np.ones(1, np.int64), successes=np.ones(1, np.float32),
+        angle_errors=np.zeros(1, np.float32),
+    )  # fmt: skip
+    header, body = split(encode_episodes(report, RUN))
+    for a in header["arrays"]:
+        a["shape"] = [-1]
+    relayout(header)
+    with pytest.raises(WireError, match="bad_shape: array 'returns' must be"):
+        decode_episodes(join(header, body, kind=Kind.EPISODES), RUN, LIMITS)
 
 
 # ---- the network ------------------------------------------------------------------------
