@@ -19,6 +19,7 @@ import json
 import math
 import struct
 import time
+import tracemalloc
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -68,11 +69,15 @@ N_MATCHES = 8
 #: What the learner of :func:`learner_config` expects: Wahba points, a quaternion action.
 SPEC = TransitionSpec((N_MATCHES, 6), 4, ppo=False, quaternion_slot=(0, 4))
 PREFIX = struct.Struct("<4sHHI")
-#: Frames generated per mutation; rounds of sending them all; RSS growth allowed after the
-#: first round.
+#: Frames generated per mutation, and rounds of sending them all.
 PER_MUTATION = 48
 ROUNDS = 3
-RSS_BOUND_MB = 8.0
+#: RSS growth allowed over all rounds: Zenoh's buffers and the C heap settle at 6 to 11 MB
+#: more (measured), once, whatever the number of frames. Keeping the frames would take ~10 MB
+#: a round.
+RSS_BOUND_MB = 16.0
+#: Python memory still allocated after rounds 2 and 3 that was allocated during them.
+PYTHON_BOUND_MB = 0.5
 NET = {
     "encoder": "pointnet",
     "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
@@ -682,6 +687,8 @@ def test_generated_bad_frames_are_refused_and_counted_by_the_learner(net, tmp_pa
         # The same frames ROUNDS times: the first warms zenoh's buffers and the heap up, the
         # others show whether memory grows with the frames refused.
         for r in range(1, ROUNDS + 1):
+            if r == 2:
+                tracemalloc.start()
             start = time.monotonic()
             for bad, _ in frames:
                 stranger.put(f"bpp/{RUN}/transitions/{bad.key}", bad.payload)
@@ -693,6 +700,9 @@ def test_generated_bad_frames_are_refused_and_counted_by_the_learner(net, tmp_pa
             print(
                 f"\nround {r}: {len(frames)} frames refused in {took:.1f} s, RSS {rss[-1]:.1f} MB"
             )
+        gc.collect()
+        kept_mb = tracemalloc.get_traced_memory()[0] / 2**20
+        tracemalloc.stop()
         time.sleep(0.3)  # nothing more may arrive
         got = rejected()
         print(f"by reason (one round): {dict(sorted(expected.items()))}")
@@ -701,8 +711,12 @@ def test_generated_bad_frames_are_refused_and_counted_by_the_learner(net, tmp_pa
         metrics = service.metrics()
         assert metrics["rejected_total"] == ROUNDS * len(frames)
         assert all(metrics[f"rejected/{k}"] == ROUNDS * v for k, v in expected.items())
-        print(f"RSS growth: {rss[1] - rss[0]:.1f} MB in round 1, {rss[-1] - rss[1]:.1f} MB after")
-        assert rss[-1] - rss[1] < RSS_BOUND_MB
+        print(
+            f"RSS growth: {rss[1] - rss[0]:.1f} MB in round 1, {rss[-1] - rss[1]:.1f} MB after; "
+            f"Python memory kept from rounds 2-{ROUNDS}: {kept_mb:.3f} MB"
+        )
+        assert rss[-1] - rss[0] < RSS_BOUND_MB
+        assert kept_mb < PYTHON_BOUND_MB
 
         # The pipe still works, and a change would show: one more valid batch is taken.
         batch = valid_batch(99, seq=8)
