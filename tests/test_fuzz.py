@@ -72,10 +72,10 @@ PREFIX = struct.Struct("<4sHHI")
 #: Frames generated per mutation, and rounds of sending them all.
 PER_MUTATION = 48
 ROUNDS = 3
-#: RSS growth allowed over all rounds: Zenoh's buffers and the C heap settle at 6 to 11 MB
-#: more (measured), once, whatever the number of frames. Keeping the frames would take ~10 MB
-#: a round.
-RSS_BOUND_MB = 16.0
+#: RSS growth allowed over all rounds. Measured: 1.3 to 12.4 MB in 11 runs, up and down between
+#: rounds rather than with the frames (Zenoh's buffers, the C heap); keeping the frames would
+#: take about 10 MB a round.
+RSS_BOUND_MB = 20.0
 #: Python memory still allocated after rounds 2 and 3 that was allocated during them.
 PYTHON_BOUND_MB = 0.5
 NET = {
