@@ -36,8 +36,9 @@ What each role may do (``<run>`` is the run id, ``*`` for any run) is
 :data:`ROLE_RULES`:
 
 =========  ====================================================================
-learner    put weights, ``acks/learner``, ``metrics/learner``; answer queries on
-           ``weights/latest``; subscribe to transitions, episodes, eval
+learner    put weights, ``acks/learner``, ``metrics/learner``, ``probe/learner``;
+           answer queries on ``weights/latest``; subscribe to transitions,
+           episodes, eval
 actor      put transitions, episodes, eval, ``metrics/actor*``; subscribe to
            weights and acks; query ``weights/latest``
 dashboard  subscribe to everything of the run, query ``weights/latest``; put nothing
@@ -83,7 +84,7 @@ ROLES = ("learner", "actor", "dashboard")
 #: Ingress: what the role may send into the router; egress: what the router may deliver to it.
 ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "learner": {
-        "put": (("weights", "acks/learner", "metrics/learner"),
+        "put": (("weights", "acks/learner", "metrics/learner", "probe/learner"),
                 ("transitions/*", "episodes/*", "eval/*")),
         "declare_subscriber": (("transitions/*", "episodes/*", "eval/*"), ("**",)),
         "declare_queryable": (("weights/latest",), ()),

@@ -210,12 +210,17 @@ def test_access_control_per_role(router, files):
         join(r) for r in ("learner", "actor", "actor", "dashboard")
     )
     try:
-        transitions, weights, seen = [], [], {"transitions": [], "metrics": [], "weights": []}
+        transitions, weights, seen = (
+            [],
+            [],
+            {"transitions": [], "metrics": [], "weights": [], "probe": []},
+        )
         learner.subscribe("transitions", lambda src, p: transitions.append(p))
         other_actor.subscribe_weights(weights.append)
         dashboard.subscribe("transitions", lambda src, p: seen["transitions"].append(p))
         dashboard.subscribe("metrics", lambda src, p: seen["metrics"].append((src, p)))
         dashboard.subscribe_weights(seen["weights"].append)
+        dashboard.subscribe("probe", lambda src, p: seen["probe"].append(p))
         time.sleep(0.5)  # the subscriptions reach the router
 
         # An actor's weights are dropped at the router, and its queryable never answers.
@@ -225,6 +230,8 @@ def test_access_control_per_role(router, files):
         # Actors may not speak for the learner; the dashboard may not publish at all.
         actor.put("metrics", "learner", b"forged learner metrics")
         actor.put("acks", "learner", b"forged acks")
+        actor.put("probe", "learner", b"forged probe")
+        learner.put("probe", "learner", b"probe")
         dashboard.put("transitions", "actor0", b"forged by the dashboard")
         dashboard.put("metrics", "dashboard", b"dashboard metrics")
         actor.put("transitions", "actor0", b"real")
@@ -238,6 +245,7 @@ def test_access_control_per_role(router, files):
         assert other_actor.fetch_weights(timeout_s=2.0) == b"genuine"
         assert dashboard.fetch_weights(timeout_s=2.0) == b"genuine"
         assert seen["weights"] == [b"genuine"]
+        assert seen["probe"] == [b"probe"]
         assert sorted(seen["metrics"]) == [
             ("actor0", b"actor metrics"),
             ("dashboard", b"dashboard metrics"),  # its own, delivered locally only
