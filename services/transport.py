@@ -41,6 +41,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from services.config import TransportConfig
@@ -55,6 +56,7 @@ __all__ = [
     "Transport",
     "ZenohTransport",
     "open_zenoh",
+    "read_credentials",
     "zenoh_config",
 ]
 
@@ -216,8 +218,11 @@ def zenoh_config(
     """The ``zenoh.Config`` of ``config`` (``mode``/``listen`` override it, for a router).
 
     Starts from ``config.zenoh_config`` (a JSON5 file: TLS, authentication,
-    access control) when given. A client keeps retrying its router once
-    connected (``connect/retry``), so a restarted router is rejoined.
+    access control) when given, and the user and password of user/password
+    authentication from ``config.credentials_file`` (one ``user:password``
+    line; ValueError if it is missing or malformed). A client keeps retrying
+    its router once connected (``connect/retry``), so a restarted router is
+    rejoined.
     """
     import zenoh
 
@@ -238,6 +243,10 @@ def zenoh_config(
             "period_increase_factor": 2,
         },
     }
+    if config.credentials_file is not None:
+        user, password = read_credentials(config.credentials_file)
+        settings["transport/auth/usrpwd/user"] = user
+        settings["transport/auth/usrpwd/password"] = password
     endpoints = listen if listen is not None else config.listen
     if endpoints:
         settings["listen/endpoints"] = endpoints
@@ -246,6 +255,21 @@ def zenoh_config(
     for key, value in settings.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def read_credentials(path: Path) -> tuple[str, str]:
+    """``(user, password)`` from a file of one ``user:password`` line (the format of a Zenoh
+    router's ``usrpwd`` dictionary); ValueError naming the file if it is not that."""
+    try:
+        line = path.read_text().strip()
+    except OSError as err:
+        raise ValueError(f"transport.credentials_file {str(path)!r}: {err.strerror}") from None
+    user, sep, password = line.partition(":")
+    if not (sep and user and password) or "\n" in line:
+        raise ValueError(
+            f"transport.credentials_file {str(path)!r} must hold one line 'user:password'"
+        )
+    return user, password
 
 
 def open_zenoh(
@@ -258,10 +282,13 @@ def open_zenoh(
 
     Logs "waiting for the router at <endpoint>" every ``log_every_s``. Gives
     up (ConnectionError) after ``deadline_s`` seconds (None: keep trying) or
-    once ``stop`` is set.
+    once ``stop`` is set. A config Zenoh refuses (``zenoh.ZError``) or a bad
+    ``credentials_file`` (ValueError) raises at once.
     """
     import zenoh
 
+    # A bad config file or credentials fail here, at once, not as a missing router.
+    zenoh_config(config)
     start = time.monotonic()
     last_log = -log_every_s
     delay = 0.1
