@@ -5,7 +5,8 @@
 #
 # The one-shot service `secrets` makes the run's credentials with the image itself
 # (python -m services.secure), on the first `up` only, into the volume `zenoh-secrets`
-# at /run/secrets/bpp: a CA, the router's certificate for the name `router` and each role's
+# at /run/secrets/bpp: a CA, the router's certificate for the name `router` (and loopback,
+# for a check from the router's own container, as tests/test_deploy.py runs it) and each role's
 # client certificate, a password per role and the router's dictionary of them (every file
 # mode 0600, owned by the image's user 10001; the CA's key is not kept). So no host needs
 # Python or openssl. `docker compose down -v` deletes them with the run's volumes, and the
@@ -25,7 +26,8 @@ services:
     command:
       - >-
         test -f /run/secrets/bpp/users.txt
-        || exec python -m services.secure /run/secrets/bpp --host router
+        || exec python -m services.secure /run/secrets/bpp --host router --host localhost
+        --host 127.0.0.1
     volumes:
       - zenoh-secrets:/run/secrets/bpp
     restart: "no"

@@ -109,8 +109,30 @@ def interpolate(node: Any, variables: dict[str, str]) -> Any:
     return out
 
 
-def load_compose(variables: dict[str, str]) -> dict[str, Any]:
-    return interpolate(yaml.safe_load(COMPOSE.read_text()), variables)
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``override`` layered on ``base`` as ``docker compose -f base -f override`` does, for the
+    keys these files use: mappings merge (environment, depends_on, healthcheck), volumes
+    merge by their target, ports add up, anything else (command, healthcheck.test) replaces."""
+    out = dict(base)
+    for key, value in override.items():
+        old = base.get(key)
+        if key == "volumes" and isinstance(value, list):
+            by_target = {v.split(":")[1]: v for v in [*(old or []), *value]}
+            out[key] = list(by_target.values())
+        elif key == "ports":
+            out[key] = [*(old or []), *value]
+        elif isinstance(value, dict) and isinstance(old, dict) and key not in ("command",):
+            out[key] = merge(old, value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_compose(variables: dict[str, str], files: tuple[Path, ...] = (COMPOSE,)) -> dict:
+    spec: dict[str, Any] = {}
+    for path in files:
+        spec = merge(spec, interpolate(yaml.safe_load(path.read_text()), variables))
+    return spec
 
 
 def dockerfile_instructions() -> list[tuple[str, str]]:
@@ -134,9 +156,15 @@ def image_entrypoint() -> list[str]:
 class Compose:
     """compose.yaml's services as local processes; see the module docstring."""
 
-    def __init__(self, tmp: Path, variables: dict[str, str], scale: dict[str, int]):
+    def __init__(
+        self,
+        tmp: Path,
+        variables: dict[str, str],
+        scale: dict[str, int],
+        files: tuple[Path, ...] = (COMPOSE,),
+    ):
         self.tmp = tmp
-        self.spec = load_compose(variables)
+        self.spec = load_compose(variables, files)
         self.services: dict[str, dict[str, Any]] = self.spec["services"]
         self.scale = scale
         self.hosts = {*self.services, "0.0.0.0"}
@@ -152,6 +180,15 @@ class Compose:
         self.volumes = {name: tmp / "volumes" / name for name in self.spec.get("volumes", {})}
         for path in self.volumes.values():
             path.mkdir(parents=True)
+        self.all_mounts = sorted(  # every named volume's mount point, for file contents
+            {
+                (self.volumes[e.split(":")[0]], e.split(":")[1])
+                for service in self.services.values()
+                for e in service.get("volumes", [])
+                if e.split(":")[0] in self.volumes
+            }
+        )
+        self.completed: set[str] = set()  # one-shot services that exited 0
         self.procs: dict[str, subprocess.Popen] = {}
         self.groups: list[int] = []  # every process group started, to check none is left
         self.hostnames: dict[str, str] = {}
@@ -172,10 +209,23 @@ class Compose:
             if source in self.volumes:
                 out.append((self.volumes[source], target))
             else:
-                out.append(((COMPOSE.parent / source).resolve(), target))
+                out.append((self._bind(source), target))
         return out
 
-    def _rewrite(self, text: str, mounts: list[tuple[Path, str]], workdir: str) -> str:
+    def _bind(self, source: str) -> Path:
+        """A bind-mounted directory; config files in it (JSON5) name container paths, so they
+        are read from a copy with those paths translated, as a mount namespace would."""
+        path = (COMPOSE.parent / source).resolve()
+        if not path.is_dir() or not any(path.glob("*.json5")):
+            return path
+        copy = self.tmp / "binds" / path.name
+        if not copy.exists():
+            copy.mkdir(parents=True)
+            for file in path.iterdir():
+                (copy / file.name).write_text(self._rewrite(file.read_text(), self.all_mounts))
+        return copy
+
+    def _rewrite(self, text: str, mounts: list[tuple[Path, str]]) -> str:
         def host_port(m: re.Match) -> str:
             if m.group(1) not in self.hosts:
                 return m.group(0)
@@ -184,9 +234,10 @@ class Compose:
         text = re.sub(r"\b([\w.]+):(\d+)\b", host_port, text)
         if text.isdigit() and int(text) in self.ports:
             text = str(self.ports[int(text)])
-        for local, target in mounts:
-            if not target.startswith(workdir.rstrip("/") + "/"):
-                text = re.sub(rf"(?<![\w/]){re.escape(target)}(?=/|$|\"|')", str(local), text)
+        for local, target in mounts:  # absolute container paths; relative ones are symlinks
+            text = re.sub(rf"(?<![\w/]){re.escape(target)}(?=[/\s\"']|$)", str(local), text)
+            # Never a container path on this machine's own file system.
+            assert not re.search(rf"(?<![\w/]){re.escape(target)}\b", text), text
         return text
 
     def argv(self, name: str, command: list[str] | None = None) -> tuple[list[str], dict, Path]:
@@ -197,14 +248,14 @@ class Compose:
         cwd = self.tmp / "containers" / name
         cwd.mkdir(parents=True, exist_ok=True)
         for local, target in mounts:
-            if target.startswith(workdir.rstrip("/") + "/"):
+            if workdir != "/" and target.startswith(workdir.rstrip("/") + "/"):
                 link = cwd / target[len(workdir.rstrip("/")) + 1 :]
                 if not link.exists():
                     link.parent.mkdir(parents=True, exist_ok=True)
                     link.symlink_to(local)
         if command is None:
             command = [*service.get("entrypoint", image_entrypoint()), *service["command"]]
-        argv = [self._rewrite(a, mounts, workdir) for a in command]
+        argv = [self._rewrite(a, mounts) for a in command]
         # The image's `bpp` is the console script of services.cli:main (pyproject.toml).
         if argv[0] == "bpp":
             argv = [sys.executable, "-m", "services.cli", *argv[1:]]
@@ -213,7 +264,7 @@ class Compose:
         env["PYTHONPATH"] = str(ROOT)  # the image has the project installed
         env["PYTHONUNBUFFERED"] = "1"
         for key, value in (service.get("environment") or {}).items():
-            env[key] = self._rewrite(str(value), mounts, workdir)
+            env[key] = self._rewrite(str(value), mounts)
         return argv, env, cwd
 
     # ---- docker compose up / stop ----------------------------------------------
@@ -222,8 +273,16 @@ class Compose:
         return self.scale.get(name, deploy.get("replicas", 1))
 
     def up(self, name: str) -> list[str]:
-        """Start every replica of ``name`` once its dependencies are healthy."""
+        """Start every replica of ``name`` once its dependencies are healthy (or done)."""
         for dependency, condition in self.services[name].get("depends_on", {}).items():
+            if condition == {"condition": "service_completed_successfully"}:
+                if dependency not in self.completed:
+                    for replica in self.up(dependency):
+                        status = self.procs[replica].wait(120)
+                        assert status == 0, f"{replica}: {status}\n{self.log(replica)}"
+                        del self.procs[replica]
+                    self.completed.add(dependency)
+                continue
             assert condition == {"condition": "service_healthy"}, condition
             for replica in self.replica_names(dependency):
                 self.wait_healthy(replica)
@@ -804,3 +863,30 @@ def test_two_peered_routers_join_one_run(tmp_path):
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(5)
+
+
+@pytest.mark.slow
+def test_secure_override_runs_a_tls_router_that_admits_only_credentials(tmp_path):
+    """compose.yaml + compose.secure.yaml without Docker: the one-shot `secrets` service makes
+    the credentials, the router listens on TLS with deploy/zenoh/router.json5, the router's
+    own healthcheck (TLS, client certificate and password of the dashboard role) passes, and
+    compose.yaml's plain one, without credentials, is refused."""
+    pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+    variables = {"BPP_RUN_ID": "secure-test"}
+    compose = Compose(tmp_path, variables, scale={}, files=(COMPOSE, SECURE))
+    plain = Compose(tmp_path / "plain", variables, scale={})
+    try:
+        compose.up("router")
+        assert "secrets" in compose.completed
+        secrets_dir = compose.volumes["zenoh-secrets"]
+        assert {"ca.pem", "users.txt", "dashboard.credentials"} <= {
+            p.name for p in secrets_dir.iterdir()
+        }
+        assert compose.wait_healthy("router-1", 90).startswith("healthy: router ")
+        plain.ports, plain.hostnames = compose.ports, compose.hostnames
+        refused = plain.healthcheck("router-1")
+        assert refused.returncode == 1, refused.stdout + refused.stderr
+        assert compose.stop("router") == {"router-1": 0}
+    finally:
+        compose.close()
+    assert not compose.leftovers()
