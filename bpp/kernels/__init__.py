@@ -15,6 +15,15 @@ C++ compiler and ninja (a dependency of the package). Where it fails,
 :func:`load` warns once and returns False, and callers use their pure-torch
 path, which computes the same quantities (the tests compare the two).
 Setting ``BPP_NATIVE=0`` skips the kernels.
+
+**Built kernels are loaded directly.** Each build leaves a stamp beside its
+library: the SHA-256 of the source, the compiler flags and the torch version.
+:func:`load` loads a library whose stamp matches without torch's builder, so
+with no compiler (a runtime image, deploy/Dockerfile, which builds them into
+``TORCH_EXTENSIONS_DIR`` ahead) and without the builder's lock, which processes
+starting together would otherwise queue on (and a killed build would leave
+behind). A library built from other sources, flags or torch is never loaded;
+the kernel is built again (or, with no compiler, the pure-torch path is used).
 """
 
 from __future__ import annotations
@@ -125,28 +134,76 @@ def _clear_stale_lock(extension: str) -> None:
             lock.unlink(missing_ok=True)
 
 
+def _stamp(name: str, cflags: list[str]) -> str:
+    """What a build of ``name`` with ``cflags`` depends on: source, flags, torch."""
+    import hashlib
+
+    import torch
+
+    source = hashlib.sha256((_HERE / f"{name}.cpp").read_bytes()).hexdigest()
+    return f"source sha256 {source}\ncflags {' '.join(cflags)}\ntorch {torch.__version__}\n"
+
+
+def _load_prebuilt(extension: str, stamp: str) -> bool:
+    """Load the built library of ``extension`` if its stamp is ``stamp``; False if none is."""
+    from torch.utils import cpp_extension
+
+    # torch's own choice of directory: TORCH_EXTENSIONS_DIR/<extension>, else its user cache.
+    try:
+        directory = cpp_extension._get_build_directory(extension, verbose=False)
+    except OSError:  # no such build, and no right to make its directory (a read-only image)
+        return False
+    library = pathlib.Path(directory) / f"{extension}.so"
+    try:
+        if library.with_suffix(".stamp").read_text() != stamp:
+            return False
+    except OSError:
+        return False
+    import torch
+
+    torch.ops.load_library(str(library))
+    return True
+
+
 @functools.cache
 def load(name: str) -> bool:
-    """Build (or reuse) and load the kernel ``bpp/kernels/<name>.cpp``; False if unavailable."""
+    """Load the kernel ``bpp/kernels/<name>.cpp``, built now if no build of these sources,
+    flags and torch is there; False if unavailable.
+
+    A library with a matching stamp is loaded directly: no compiler, no build lock, so the
+    processes of a service that start together never wait on each other's build.
+    """
     if os.environ.get("BPP_NATIVE", "1") == "0":
+        return False
+    suffix, arch = _arch_flags()
+    extension, cflags = f"bpp_{name}{suffix}", ["-O3", *arch]
+    stamp = _stamp(name, cflags)
+    try:
+        if _load_prebuilt(extension, stamp):
+            _log.debug("loaded the built C++ kernel %s", name)
+            return True
+    except Exception as err:  # a damaged library: the torch path is still right
+        _warn_unavailable(name, f"the built library failed to load: {err}")
         return False
     compiler = os.environ.get("CXX", "c++")
     if shutil.which(compiler) is None:
-        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH")
+        _warn_unavailable(name, f"no C++ compiler {compiler!r} on PATH, and no built library")
         return False
-    suffix, arch = _arch_flags()
     try:
         from torch.utils import cpp_extension
 
-        _clear_stale_lock(f"bpp_{name}{suffix}")
+        _clear_stale_lock(extension)
         with _ninja_on_path():
-            cpp_extension.load(
-                name=f"bpp_{name}{suffix}",
+            library = cpp_extension.load(
+                name=extension,
                 sources=[str(_HERE / f"{name}.cpp")],
-                extra_cflags=["-O3", *arch],
+                extra_cflags=cflags,
                 is_python_module=False,
                 verbose=False,
             )
+        written = pathlib.Path(library).with_suffix(".stamp.tmp")
+        written.write_text(stamp)
+        os.replace(written, pathlib.Path(library).with_suffix(".stamp"))
     except Exception as err:  # any build failure means "use the torch path"
         # The first compiler diagnostic says more than torch's summary line.
         lines = str(err).strip().splitlines() or [""]
