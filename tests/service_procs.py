@@ -122,7 +122,7 @@ def rss_mb(pid: int) -> float:
 
 class MetricsWatch:
     """A Zenoh client of the test's router that keeps the latest metrics of every source
-    (``bpp/<run>/metrics/<source>``) and counts the transition frames of every actor."""
+    (``bpp/<run>/metrics/<source>``)."""
 
     def __init__(self, endpoint: str, run_id: str) -> None:
         import zenoh
@@ -133,7 +133,6 @@ class MetricsWatch:
 
         self.run_id = run_id
         self.latest: dict[str, dict[str, float]] = {}
-        self.frames: dict[str, int] = {}
         self._lock = threading.Lock()
         self.session = zenoh.open(zenoh_config(TransportConfig(connect=[endpoint])))
 
@@ -143,27 +142,14 @@ class MetricsWatch:
             with self._lock:
                 self.latest[source] = dict(report.values)
 
-        def on_transitions(sample: Any) -> None:
-            source = str(sample.key_expr).rsplit("/", 1)[1]
-            with self._lock:
-                self.frames[source] = self.frames.get(source, 0) + 1
-
-        self._subs = [
-            self.session.declare_subscriber(f"bpp/{run_id}/metrics/*", on_metrics),
-            self.session.declare_subscriber(f"bpp/{run_id}/transitions/*", on_transitions),
-        ]
+        self._sub = self.session.declare_subscriber(f"bpp/{run_id}/metrics/*", on_metrics)
 
     def get(self, source: str, key: str, default: float = 0.0) -> float:
         with self._lock:
             return self.latest.get(source, {}).get(key, default)
 
-    def frames_of(self, source: str) -> int:
-        with self._lock:
-            return self.frames.get(source, 0)
-
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
+        self._sub.undeclare()
         self.session.close()
 
 
