@@ -135,8 +135,12 @@ def save_checkpoint(
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:012d}"
     tmp = root / f"step_{step:012d}.tmp"
+    pointer = root / _LATEST
     if tmp.exists():
-        shutil.rmtree(tmp)
+        if pointer.is_file() and pointer.read_text().strip() == tmp.name:
+            _promote(root, tmp, final)  # a crash mid-swap below left latest naming tmp
+        else:
+            shutil.rmtree(tmp)
     tensors: dict[str, Tensor] = {}
     structure = _encode(dict(state), "", tensors)
     tmp.mkdir()
@@ -145,14 +149,25 @@ def save_checkpoint(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a full disk should not keep the partial copy
         raise
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    _write_text_atomic(root / _LATEST, final.name + "\n")
+    _promote(root, tmp, final)
     existing = sorted(p for p in root.glob("step_*") if p.is_dir() and not p.name.endswith(".tmp"))
     for old in existing[:-keep]:
         shutil.rmtree(old)
     return final
+
+
+def _promote(root: Path, tmp: Path, final: Path) -> None:
+    """Rename the complete checkpoint ``tmp`` to ``final`` and name it in ``latest``.
+
+    A checkpoint of the same step as an existing one (a SIGTERM right after a periodic one)
+    replaces it; ``latest`` names ``tmp`` while the old directory is removed, so at every
+    moment it names a complete checkpoint.
+    """
+    if final.exists():
+        _write_text_atomic(root / _LATEST, tmp.name + "\n")
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    _write_text_atomic(root / _LATEST, final.name + "\n")
 
 
 def _write(

@@ -144,6 +144,42 @@ def test_a_resumed_learner_counts_what_its_predecessor_lost_as_gaps(tmp_path):
     assert m["received/actor0"] == 5 and m["next_seq/actor0"] == 8  # 0..3 restored, and 7
 
 
+def test_a_checkpoint_of_the_same_step_replaces_it_and_latest_always_names_a_whole_one(
+    tmp_path, monkeypatch
+):
+    """A SIGTERM checkpoint at the step of the periodic one: a crash while the old directory
+    is removed (here rmtree raises) leaves ``latest`` naming the new, complete copy, and the
+    next save promotes it instead of deleting it."""
+    import shutil
+
+    import torch
+
+    import services.checkpoint as checkpoint
+
+    save_checkpoint(tmp_path, 5, {"w": torch.zeros(3)}, {"n": 1})
+    real_rmtree = shutil.rmtree
+
+    def crash(path, *args, **kwargs):
+        if Path(path).name == "step_000000000005":
+            raise KeyboardInterrupt("killed mid-swap")
+        real_rmtree(path, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoint.shutil, "rmtree", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(tmp_path, 5, {"w": torch.ones(3)}, {"n": 2})
+    monkeypatch.setattr(checkpoint.shutil, "rmtree", real_rmtree)
+    assert latest_checkpoint(tmp_path).name == "step_000000000005.tmp"
+    assert load_checkpoint(tmp_path)[1] == {"n": 2}
+    save_checkpoint(tmp_path, 5, {"w": torch.full((3,), 2.0)}, {"n": 3})
+    loaded, meta = load_checkpoint(tmp_path)
+    assert latest_checkpoint(tmp_path).name == "step_000000000005"
+    assert meta == {"n": 3} and torch.equal(loaded["w"], torch.full((3,), 2.0))
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
+        "latest",
+        "step_000000000005",
+    ]
+
+
 def test_a_failed_checkpoint_write_raises_oserror_and_keeps_the_previous_one(tmp_path):
     """A full disk, here a file-size limit (RLIMIT_FSIZE) in a child process: the tensor
     file's write fails inside safetensors, which must surface as an OSError."""
