@@ -10,9 +10,10 @@ A :class:`Dashboard` logs decoded messages of a run to a rerun
     bpp/<run>/probe/*      PolicyProbe      the learner's policy probe, at each evaluation
     bpp/<run>/alive/**     liveliness       who joins and who leaves
 
-Every value is logged on two time lines: ``step`` (env steps; the learner's
-count, which actors' data also takes once the learner has reported, so that
-all curves share one axis) and ``wall`` (unix time). docs/dashboard.md lists
+Every value is logged on two time lines: ``step`` (env steps taken by the
+learner; an actor's data takes the learner's latest step once the learner
+has reported, its own step count before, so that all curves share one axis)
+and ``wall`` (unix time). docs/dashboard.md lists
 every entity path; :func:`blueprint` lays them out.
 
 A frame that fails validation is logged as text with its reason and counted
@@ -226,6 +227,7 @@ class Dashboard:
         self.rec = recording
         self._lock = threading.Lock()
         self.learner_step = 0
+        self._learner_seen = False
         self.alive: dict[str, set[str]] = {}
         self.rejected = 0
         self._rejected_by_reason: dict[str, float] = {}
@@ -249,7 +251,9 @@ class Dashboard:
         self.rec.log("log", rr.TextLog(text, level=level))
 
     def _global_step(self, step: int) -> int:
-        return max(int(step), self.learner_step)
+        """An actor's step on the shared axis: the learner's latest, once it has reported
+        (an actor counts only its own steps, and may run ahead of what the learner took)."""
+        return self.learner_step if self._learner_seen else int(step)
 
     # ---- messages ---------------------------------------------------------------
     def log_metrics(self, report: MetricsReport) -> None:
@@ -261,6 +265,7 @@ class Dashboard:
         with self._lock:
             if learner:
                 self.learner_step = max(self.learner_step, report.step)
+                self._learner_seen = True
             step = report.step if learner else self._global_step(report.step)
             self._at(step, report.wall_time)
             for key, value in report.values.items():

@@ -142,6 +142,27 @@ def test_prober_samples_from_its_own_generator_and_leaves_the_global_one_alone(t
     assert first.dispersion[0] <= first.dispersion[1] <= first.dispersion[2] <= 0
 
 
+def test_actors_data_takes_the_learner_s_step_once_it_has_reported(tmp_path):
+    from services.messages import EpisodeReport, MetricsReport
+
+    path = tmp_path / "d.rrd"
+    dashboard = Dashboard(open_recording("r", Outputs(save=path)))
+    dashboard.log_metrics(MetricsReport("actor0", 50, 1.0, {"steps_per_s": 7.0}))
+    dashboard.log_metrics(MetricsReport("learner", 30, 2.0, {"episode_return_mean": -5.0}))
+    report = EpisodeReport(
+        "actor0", "train", 90, 3, 0, np.array([-1.0, -3.0]), np.array([1, 1]),
+        np.array([np.nan, np.nan], np.float32), np.array([np.nan, np.nan], np.float32),
+    )  # fmt: skip
+    dashboard.log_episodes(report)
+    dashboard.close()
+    rows = read_rrd(path)
+    assert series(rows["throughput/produced/actor0"]) == {50: 7.0}  # before the learner
+    assert series(rows["return/train/actor0"]) == {30: -2.0}  # the learner's step, the mean
+    assert series(rows["return/train/mean"]) == {30: -5.0}
+    assert "success/train/actor0" not in rows  # no success reported: no curve
+    assert rows["return/train/mean"][0]["wall"] is not None
+
+
 class _PoseEnv:
     """What :class:`EvalTrace` reads of a ManiSkill pose env: the TCP pose, the mode, the box."""
 
