@@ -82,6 +82,7 @@ LEARNER_SERIES: dict[str, str] = {
     "env_steps_per_s": "throughput/consumed",
     "updates_per_s": "throughput/updates_per_s",
     "replay_ratio": "replay_ratio/achieved",
+    "actors_alive": "actors/alive_by_learner",
     "lag_min": "lag/min",
     "lag_mean": "lag/mean",
     "lag_max": "lag/max",
