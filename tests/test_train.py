@@ -191,6 +191,9 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path, free_port):
             run.wait()
     assert "[launch]" in log.read_text()
     (run_dir,) = runs.glob("tiny-*")
+    # The dashboard beside the launch recorded the run, and stopped with it.
+    assert (run_dir / "dashboard.rrd").stat().st_size > 0, (run_dir / "dashboard.log").read_text()
+    assert "dashboard: closed" in (run_dir / "dashboard.log").read_text()
     _, meta = load_checkpoint(run_dir)
     interrupted_at = meta["steps"]
     assert 256 <= interrupted_at < 10**6
