@@ -70,18 +70,11 @@ $(KERNELS): $(wildcard bpp/kernels/*.cpp) $(STAMP)
 	@if $(PY) -m bpp.kernels; then touch $@; else \
 	    echo "warning: C++ kernels unavailable; bpp uses its pure-torch paths" >&2; fi
 
-# The service as users meet it: a router, a learner and $(ACTORS) actors on this host.
-# Beside it a dashboard process records the run, as `bpp train` does, in
-# $(RUNS)/<run>/dashboard.rrd (its own log in dashboard.log there); it stops
-# when the launch ends, or with it on Ctrl-C.
+# The service as users meet it: a router, a learner and $(ACTORS) actors on this host,
+# and a dashboard process that records the run in $(RUNS)/<run>/dashboard.rrd.
 run: setup
-	@id=$(RUN_ID); mkdir -p $(RUNS)/$$id; \
-	$(BPP) dashboard --config $(CONFIG) --set run_id=$$id \
-	    --set 'transport.connect=["$(ROUTER)"]' --save $(RUNS)/$$id/dashboard.rrd \
-	    >$(RUNS)/$$id/dashboard.log 2>&1 & dashboard=$$!; \
 	$(BPP) launch --actors $(ACTORS) --router $(ROUTER) --config $(CONFIG) \
-	    --set output_dir=$(RUNS) --set run_id=$$id; status=$$?; \
-	kill -TERM $$dashboard 2>/dev/null; wait $$dashboard; exit $$status
+	    --set output_dir=$(RUNS) --set run_id=$(RUN_ID)
 
 # The same training in one process (deterministic: the same config gives the same numbers).
 train: setup

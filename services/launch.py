@@ -15,12 +15,17 @@
   capped at :data:`MAX_RESTART_DELAY_S`, at most ``max_restarts`` times per
   actor; an actor that exits 0 on its own stays down;
 - shows a progress bar driven by the learner's ``metrics.jsonl``;
+- records the run, unless ``dashboard.record`` is off: a ``bpp dashboard``
+  child (role ``[dashboard]``, started before the learner and stopped after it,
+  not restarted) saves everything the services publish to
+  ``<run_dir>/dashboard.rrd``, or ``dashboard-<k>.rrd`` for the k-th resume;
 - stops when the learner exits 0 (it has consumed ``total_steps``), when the
   learner or the router fails, or on SIGINT/SIGTERM/SIGHUP, always in the same
   order: the actors (SIGTERM, then SIGKILL of their process groups after
   ``actor_grace_s``), the learner (SIGTERM, it checkpoints; SIGKILL after
-  ``learner_grace_s``), the router (``router_grace_s``); with the default
-  graces (3, 8 and 2.5 s) all within 15 s. A second Ctrl-C skips the
+  ``learner_grace_s``), the dashboard (it closes its recording;
+  ``dashboard_grace_s``), the router (``router_grace_s``); with the default
+  graces (3, 8, 3 and 2.5 s) all within 17 s. A second Ctrl-C skips the
   remaining graces.
 
 With ``secure`` (``bpp launch --secure``) the run gets its own CA, router
@@ -40,6 +45,7 @@ import errno
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -68,8 +74,10 @@ __all__ = [
     "MetricsTail",
     "build_specs",
     "check_port_free",
+    "dashboard_spec",
     "launch",
     "parse_endpoint",
+    "recording_path",
     "restart_delay",
     "secure_directory",
 ]
@@ -326,8 +334,11 @@ class Launcher:
         learner_grace_s: float = 8.0,
         router_grace_s: float = 2.5,
         router_ready_s: float = ROUTER_READY_TIMEOUT_S,
+        dashboard: ChildSpec | None = None,
+        dashboard_grace_s: float = 3.0,
     ) -> None:
         roles = [router.role, learner.role, *(a.role for a in actors)]
+        roles += [dashboard.role] if dashboard is not None else []
         if len(set(roles)) != len(roles):
             raise ValueError(f"child roles must be distinct, got {roles}")
         if max_restarts < 0 or restart_delay_s < 0:
@@ -344,6 +355,8 @@ class Launcher:
         self.learner_grace_s = learner_grace_s
         self.router_grace_s = router_grace_s
         self.router_ready_s = router_ready_s
+        self.dashboard_grace_s = dashboard_grace_s
+        self._dashboard = _Child(dashboard) if dashboard is not None else None
         self._router = _Child(router)
         self._learner = _Child(learner)
         self._actors = [_Child(a) for a in actors]
@@ -445,6 +458,8 @@ class Launcher:
         self._start(self._router)
         if not self._wait_router_ready():
             return "stopped" if self._stop.is_set() else "router failed"
+        if self._dashboard is not None:  # first, so that it sees the learner's first evaluation
+            self._start(self._dashboard)
         self._start(self._learner)
         for actor in self._actors:
             self._start(actor)
@@ -481,6 +496,7 @@ class Launcher:
                 for actor in self._actors:
                     self._supervise_actor(actor, now)
                 self._check_any_actor()
+                self._check_dashboard()
                 if tail is not None:
                     self._update_bar(bar, tail)
                 self._stop.wait(POLL_S)
@@ -523,6 +539,16 @@ class Launcher:
             )
             actor.restart_at = now + delay
 
+    def _check_dashboard(self) -> None:
+        dashboard = self._dashboard
+        if dashboard is None or dashboard.proc is None or dashboard.status is not None:
+            return
+        status = dashboard.proc.poll()
+        if status is not None:
+            dashboard.status = status
+            dashboard.sweep()
+            self.log(f"dashboard exited with status {status}; the run goes on unrecorded")
+
     def _check_any_actor(self) -> None:
         if self._actors and not self._said_no_actors and all(a.gave_up for a in self._actors):
             self._said_no_actors = True
@@ -554,8 +580,10 @@ class Launcher:
             actor.restart_at = None
         self._stop_children(self._actors, self.actor_grace_s)
         self._stop_children([self._learner], self.learner_grace_s)
+        dashboard = [self._dashboard] if self._dashboard is not None else []
+        self._stop_children(dashboard, self.dashboard_grace_s)
         self._stop_children([self._router], self.router_grace_s)
-        for child in (*self._actors, self._learner, self._router):
+        for child in (*self._actors, self._learner, *dashboard, self._router):
             if child.reader is not None:
                 child.reader.join(timeout=1.0)
 
@@ -611,18 +639,9 @@ def build_specs(
         raise LaunchError(f"--actors must be at least 1, got {actors}")
     if resume and overwrite:
         raise LaunchError("--resume and --overwrite exclude each other")
-    parse_endpoint(router)
-    endpoint = router if secure is None else "tls/" + router.partition("/")[2]
+    endpoint = _client_endpoint(router, secure)
     cli = (python, "-m", "services.cli")
-    sets: list[str] = []
-    for item in (
-        *overrides,
-        "progress=false",
-        "transport.mode=client",
-        f"transport.connect={json.dumps([endpoint])}",
-    ):
-        sets += ["--set", item]
-    common = ("--config", config_path, *sets)
+    common = _client_arguments(config_path, overrides, endpoint)
     router_argv = (*cli, "router", "--listen", endpoint)
     if secure is not None:
         router_argv += ("--zenoh-config", str(secure.router_config))
@@ -642,6 +661,73 @@ def build_specs(
             ChildSpec("eval", (*cli, "actor", *actor_common, "--index", str(actors), "--eval"))
         )
     return router_spec, learner_spec, actor_specs
+
+
+def _client_endpoint(router: str, secure: SecureFiles | None) -> str:
+    """Where the children connect: ``router``, over TLS on its host and port when secure."""
+    parse_endpoint(router)
+    return router if secure is None else "tls/" + router.partition("/")[2]
+
+
+def _client_arguments(config_path: str, overrides: Sequence[str], endpoint: str) -> tuple[str, ...]:
+    """``--config`` and the ``--set`` items every child but the router gets."""
+    sets: list[str] = []
+    for item in (
+        *overrides,
+        "progress=false",
+        "transport.mode=client",
+        f"transport.connect={json.dumps([endpoint])}",
+    ):
+        sets += ["--set", item]
+    return ("--config", config_path, *sets)
+
+
+def dashboard_spec(
+    config_path: str,
+    overrides: Sequence[str],
+    recording: Path,
+    *,
+    router: str = DEFAULT_ROUTER,
+    python: str = sys.executable,
+    secure: SecureFiles | None = None,
+) -> ChildSpec:
+    """The ``bpp dashboard --save recording`` child of a launch, a client of ``router`` like
+    the learner and actors (with the dashboard role's credentials when ``secure``)."""
+    common = _client_arguments(config_path, overrides, _client_endpoint(router, secure))
+    argv = (python, "-m", "services.cli", "dashboard", *common, *_credentials(secure, "dashboard"))
+    return ChildSpec("dashboard", (*argv, "--save", str(recording)))
+
+
+def recording_path(run_dir: Path, resume: bool) -> Path:
+    """A launch's recording: ``run_dir/dashboard.rrd`` for a new run; for a resume the first
+    ``dashboard-<k>.rrd`` (k >= 1) not yet there, so that no recording is overwritten (a resumed
+    ``bpp train`` names its own by incarnation)."""
+    if not resume:
+        return run_dir / "dashboard.rrd"
+    k = 1
+    while (run_dir / f"dashboard-{k}.rrd").exists():
+        k += 1
+    return run_dir / f"dashboard-{k}.rrd"
+
+
+def _prepare_recording(run_dir: Path, resume: bool, overwrite: bool) -> Path:
+    """The recording path of a launch, after the run directory checks the learner makes.
+
+    The dashboard starts before the learner, so they are made here first: a new run must
+    not truncate the recording of a run already in ``run_dir``, and ``overwrite`` empties
+    ``run_dir`` here, since the learner would delete the recording just begun.
+    """
+    has_checkpoint = (run_dir / "checkpoints" / "latest").is_file()
+    if resume and not has_checkpoint:
+        raise LaunchError(f"--resume: no checkpoint in {run_dir}")
+    if not resume and (has_checkpoint or (run_dir / "metrics.jsonl").exists()):
+        if not overwrite:
+            raise LaunchError(
+                f"run directory {run_dir} already holds a run; pass --resume to continue it, "
+                "--overwrite to start it over, or --set run_id=<new name>"
+            )
+        shutil.rmtree(run_dir)
+    return recording_path(run_dir, resume)
 
 
 def _credentials(secure: SecureFiles | None, role: str) -> tuple[str, ...]:
@@ -696,6 +782,11 @@ def launch(
         host, _ = parse_endpoint(router)
         hosts = list(dict.fromkeys((host, "localhost", "127.0.0.1")))
         files = write_secrets(secure_directory(config), config.run_id, hosts)
+    dashboard = None
+    if config.dashboard.record:
+        recording = _prepare_recording(config.run_dir, resume, overwrite)
+        overwrite = False  # done: the learner must not delete the recording begun before it
+        dashboard = dashboard_spec(config_path, overrides, recording, router=router, secure=files)
     router_spec, learner_spec, actor_specs = build_specs(
         config_path,
         overrides,
@@ -716,6 +807,7 @@ def launch(
         metrics_path=config.run_dir / "metrics.jsonl",
         total_steps=config.total_steps,
         progress=config.progress,
+        dashboard=dashboard,
     )
     if files is not None:
         launcher.log(

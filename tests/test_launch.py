@@ -32,8 +32,11 @@ from services.launch import (
     LaunchError,
     LaunchResult,
     MetricsTail,
+    _prepare_recording,
     build_specs,
+    dashboard_spec,
     parse_endpoint,
+    recording_path,
     restart_delay,
 )
 
@@ -271,6 +274,70 @@ def test_build_specs_passes_config_transport_and_roles():
     assert all("--overwrite" not in a.argv for a in plain)
     with pytest.raises(LaunchError, match="--actors"):
         build_specs("c.yaml", [], actors=0)
+
+
+def test_the_recording_of_a_launch_never_replaces_another(tmp_path):
+    run_dir = tmp_path / "run"
+    assert recording_path(run_dir, resume=False) == run_dir / "dashboard.rrd"
+    assert _prepare_recording(run_dir, resume=False, overwrite=False) == run_dir / "dashboard.rrd"
+    with pytest.raises(LaunchError, match="--resume: no checkpoint"):
+        _prepare_recording(run_dir, resume=True, overwrite=False)
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "latest").write_text("step_000000000001\n")
+    (run_dir / "dashboard.rrd").write_bytes(b"the first leg")
+    # a new run in a run's directory would truncate its recording: refused before any start
+    with pytest.raises(LaunchError, match="already holds a run"):
+        _prepare_recording(run_dir, resume=False, overwrite=False)
+    assert _prepare_recording(run_dir, resume=True, overwrite=False) == run_dir / "dashboard-1.rrd"
+    (run_dir / "dashboard-1.rrd").write_bytes(b"the second leg")
+    assert recording_path(run_dir, resume=True) == run_dir / "dashboard-2.rrd"
+    # --overwrite empties the directory here, before the dashboard starts writing into it
+    assert _prepare_recording(run_dir, resume=False, overwrite=True) == run_dir / "dashboard.rrd"
+    assert not run_dir.exists()
+
+
+def test_dashboard_spec_saves_the_recording_as_a_client_of_the_router(tmp_path):
+    spec = dashboard_spec(
+        "c.yaml", ["seed=3"], tmp_path / "r.rrd", router="tcp/127.0.0.1:9001", python="py"
+    )
+    assert spec.role == "dashboard"
+    assert spec.argv[:6] == ("py", "-m", "services.cli", "dashboard", "--config", "c.yaml")
+    assert 'transport.connect=["tcp/127.0.0.1:9001"]' in spec.argv
+    assert spec.argv[-2:] == ("--save", str(tmp_path / "r.rrd"))
+
+
+# ---- supervision ----------------------------------------------------------------------
+def test_the_dashboard_starts_before_the_learner_and_stops_after_it(fakes: Fakes):
+    out = io.StringIO()
+    launcher = _launcher(
+        fakes,
+        fakes.spec("learner", "exit", 0, 1.0),
+        [fakes.spec("actor0", "wait")],
+        dashboard=fakes.spec("dashboard", "wait"),
+        out=out,
+    )
+    result = _run_bounded(launcher)
+    assert (result.status, result.reason) == (0, "finished")
+    started = [w[1] for w in fakes.of("start")]
+    assert started.index("dashboard") < started.index("learner")  # sees the first evaluation
+    assert [w[1] for w in fakes.of("term")] == ["actor0", "dashboard", "router"]
+    assert "[launch] dashboard stopped (status 0)" in out.getvalue()
+    assert not any(_alive(pid) for pid in fakes.pids())
+
+
+def test_a_failed_dashboard_is_reported_and_the_run_goes_on(fakes: Fakes):
+    out = io.StringIO()
+    launcher = _launcher(
+        fakes,
+        fakes.spec("learner", "exit", 0, 1.5),
+        [fakes.spec("actor0", "wait")],
+        dashboard=fakes.spec("dashboard", "exit", 2, 0.0),
+        out=out,
+    )
+    result = _run_bounded(launcher)
+    assert (result.status, result.reason) == (0, "finished")
+    assert "[launch] dashboard exited with status 2; the run goes on unrecorded" in out.getvalue()
+    assert len([w for w in fakes.of("start") if w[1] == "dashboard"]) == 1  # not restarted
 
 
 # ---- supervision ----------------------------------------------------------------------

@@ -301,3 +301,6 @@ def test_secure_launch_trains(tmp_path, free_port):
     train = [r for r in records if r["kind"] == "train"][-1]
     assert train["step"] == 400 and train["version"] > 0
     assert train["rejected_total"] == 0 and train["lost/gaps"] == 0
+    # The launch's dashboard joined with the dashboard's credentials, which the ACL lets listen.
+    assert "[dashboard] " in proc.stdout and "dashboard: closed" in proc.stdout
+    assert (tmp_path / "runs" / "secure-run" / "dashboard.rrd").stat().st_size > 0

@@ -191,9 +191,9 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path, free_port):
             run.wait()
     assert "[launch]" in log.read_text()
     (run_dir,) = runs.glob("tiny-*")
-    # The dashboard beside the launch recorded the run, and stopped with it.
-    assert (run_dir / "dashboard.rrd").stat().st_size > 0, (run_dir / "dashboard.log").read_text()
-    assert "dashboard: closed" in (run_dir / "dashboard.log").read_text()
+    # The launch's dashboard recorded the run, and stopped after the learner.
+    assert (run_dir / "dashboard.rrd").stat().st_size > 0, log.read_text()
+    assert "[dashboard] " in log.read_text() and "dashboard: closed" in log.read_text()
     _, meta = load_checkpoint(run_dir)
     interrupted_at = meta["steps"]
     assert 256 <= interrupted_at < 10**6
@@ -219,6 +219,7 @@ def test_make_resume_continues_an_interrupted_make_run(tmp_path, free_port):
     assert meta["incarnation"] >= 1 and meta["steps"] == done
     steps = [r["step"] for r in records(run_dir) if r["kind"] == "train"]
     assert steps == sorted(steps) and steps[-1] == done  # cut back, then continued
+    assert (run_dir / "dashboard-1.rrd").stat().st_size > 0  # the resume's own recording
 
 
 class IdentityPolicy(torch.nn.Module):
