@@ -13,7 +13,12 @@ side by side in interleaved blocks (best block per candidate). Target: ratio
 <= 1.0. Also the float32 table evaluation alone (value and gradient, no
 autograd), by the C++ kernel and by the pure-torch fallback.
 
-Run: python benchmarks/normalizer.py [--points 300]
+Also the two learned normalisers over the paper's range: the shipped
+``MLPNormalizer`` (fits log N) and ``PaperMLPNormalizer`` (the paper's net,
+regressing N itself), |error in log N| against the exact float64 value (itself
+accurate to about 1e-11) over ``--paper-points`` points uniform on ``[-500, 0]^3``.
+
+Run: python benchmarks/normalizer.py [--points 300] [--paper-points 100000]
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from reference import (
 )
 
 from bpp import log_normalizer
-from bpp.normalizers import load_shipped_normalizer, paper_mlp
+from bpp.normalizers import load_paper_normalizer, load_shipped_normalizer, paper_mlp
 from bpp.normalizers.chebyshev_table import chebyshev_table
 
 
@@ -72,9 +77,25 @@ def error_row(name: str, err: torch.Tensor) -> str:
     return f"  {name:<28} {float(q[0]):>10.1e} {float(q[1]):>10.1e} {float(err.max()):>10.1e}"
 
 
+def paper_range_errors(n: int, mlp_normalizer: torch.nn.Module) -> None:
+    """|error in log N| of the learned normalisers, z uniform on the paper's [-500, 0]^3."""
+    z = -500.0 * torch.rand(n, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    exact = log_normalizer(z)
+    print(f"\nLearned normalisers, |error in log N| over {n} points uniform on [-500, 0]^3:")
+    print(f"  {'':<28} {'median':>10} {'p99':>10} {'max':>10}")
+    with torch.no_grad():
+        for name, model in (
+            ("MLPNormalizer (log N)", mlp_normalizer),
+            ("PaperMLPNormalizer (N)", load_paper_normalizer()),
+        ):
+            err = (model.log_normalizer(z.float()).double() - exact).abs()
+            print(error_row(name, err))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--points", type=int, default=300)
+    parser.add_argument("--paper-points", type=int, default=100_000)
     parser.add_argument("--skip-accuracy", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -101,6 +122,7 @@ def main() -> None:
         with torch.no_grad():
             mlp = mlp_normalizer.log_normalizer(z[paper].float()).double()
         print(error_row("paper-style MLP, [-500,0]^3", (mlp - ref[paper]).abs()))
+        paper_range_errors(args.paper_points, mlp_normalizer)
 
     batch = 256
     z = -500.0 * torch.rand(batch, 3, generator=torch.Generator().manual_seed(1))
@@ -118,12 +140,19 @@ def main() -> None:
         zz = z.clone().requires_grad_(True)
         net(zz).sum().backward()
 
+    paper_normalizer = load_paper_normalizer()
+
+    def paper_net() -> None:
+        zz = z.clone().requires_grad_(True)
+        paper_normalizer.log_normalizer(zz).sum().backward()
+
     def shipped_mlp() -> None:
         zz = z.clone().requires_grad_(True)
         mlp_normalizer.log_normalizer(zz).sum().backward()
 
     table = chebyshev_table()
     candidates = {"ours": ours, "mlp": mlp, "shipped": shipped_mlp, "ours64": ours_float64}
+    candidates["paper"] = paper_net
     candidates["table_torch"] = lambda: table.evaluate_torch(z)
     if table.native:
         candidates["table_native"] = lambda: table(z)
@@ -139,6 +168,7 @@ def main() -> None:
         ("exact log_normalizer, float32", t["ours"]),
         ("exact log_normalizer, float64", t["ours64"]),
         ("shipped MLPNormalizer, float32", t["shipped"]),
+        ("PaperMLPNormalizer, float32", t["paper"]),
         ("  table value+grad, torch ops", t["table_torch"]),
     ]
     if table.native:

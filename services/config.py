@@ -79,9 +79,10 @@ class HeadConfig(BaseModel):
     z_max: float = Field(
         500.0, gt=0, description="Bingham kinds only: cap on the dispersion magnitudes |z|."
     )
-    normalizer: Literal["exact", "mlp"] = Field(
+    normalizer: Literal["exact", "mlp", "paper_mlp"] = Field(
         "exact",
-        description="Bingham kinds only: 'exact' normaliser or the paper's 'mlp' approximation.",
+        description="Bingham kinds only: the 'exact' normaliser, 'mlp' (a paper-style net "
+        "fitted to log N) or 'paper_mlp' (the paper's net regressing N itself).",
     )
     gripper: bool = Field(True, description="Pose kinds only: include the gripper action.")
     rsample_grad: Literal["unbiased", "pathwise"] = Field(

@@ -93,9 +93,14 @@ def _resolve_normalizer(normalizer: str | Normalizer) -> Normalizer:
             from bpp.normalizers.mlp import load_shipped_normalizer
 
             return load_shipped_normalizer()
-        raise ValueError(f"normalizer must be 'exact', 'mlp' or a Normalizer, got {normalizer!r}")
+        if normalizer == "paper_mlp":
+            from bpp.normalizers.paper_mlp import load_paper_normalizer
+
+            return load_paper_normalizer()
     if not isinstance(normalizer, Normalizer):
-        raise ValueError(f"normalizer must be 'exact', 'mlp' or a Normalizer, got {normalizer!r}")
+        raise ValueError(
+            f"normalizer must be 'exact', 'mlp', 'paper_mlp' or a Normalizer, got {normalizer!r}"
+        )
     return normalizer
 
 
@@ -108,8 +113,9 @@ class Bingham(Distribution):
         z: ``(..., 3)`` dispersions of ``m1..m3``, with ``z1 <= z2 <= z3 <= 0``.
         validate_args: check the constraints (orthogonality, order, sign,
             finiteness, shapes); ``ValueError`` names the problem.
-        normalizer: ``"exact"`` (default), ``"mlp"`` (the paper's learned
-            approximation, for ablations) or any
+        normalizer: ``"exact"`` (default), ``"mlp"`` (a paper-style net fitted
+            to log N), ``"paper_mlp"`` (the paper's own design, a net regressing
+            N; both for ablations) or any
             :class:`~bpp.normalizers.base.Normalizer`.
 
     Batch shape is the broadcast of ``M.shape[:-2]`` and ``z.shape[:-1]``;

@@ -150,8 +150,9 @@ class BinghamRotationHead(PolicyHead):
 
     Args:
         z_max: cap on the dispersions' magnitude (docs/design.md; the paper's 500).
-        normalizer: ``"exact"`` (default) or ``"mlp"`` (the paper's learned
-            approximation, for ablations).
+        normalizer: ``"exact"`` (default), ``"mlp"`` (a paper-style net fitted
+            to log N) or ``"paper_mlp"`` (the paper's net regressing N); the
+            nets are for ablations.
         rsample_grad: ``"unbiased"`` (default) or ``"pathwise"``; see
             :class:`BinghamRotation`.
 

@@ -58,6 +58,7 @@ __all__ = [
     "SHIPPED_WEIGHTS",
     "Z_RANGE",
     "MLPNormalizer",
+    "apply_mlp",
     "load_shipped_normalizer",
     "mlp_features",
     "paper_mlp",
@@ -101,6 +102,23 @@ def mlp_features(z: Tensor) -> Tensor:
     return 2.0 * z_sorted / Z_RANGE + 1.0
 
 
+def apply_mlp(net: nn.Sequential, x: Tensor) -> Tensor:
+    """``net(x)`` in ``x``'s dtype and device, shape ``(...,)`` for a one-output net.
+
+    The (float32) weights are cast to ``x``'s dtype and device on the fly, a
+    no-op when they match, so that float64 callers get float64 results.
+    """
+    out = x
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            w = layer.weight.to(dtype=x.dtype, device=x.device)
+            b = layer.bias.to(dtype=x.dtype, device=x.device)
+            out = torch.nn.functional.linear(out, w, b)
+        else:
+            out = layer(out)
+    return out.squeeze(-1)
+
+
 class MLPNormalizer(nn.Module):
     """The paper's learned ``log N(z)`` and ``b(z)``; a ``bpp.normalizers.base.Normalizer``.
 
@@ -123,17 +141,7 @@ class MLPNormalizer(nn.Module):
         self.eval()
 
     def _run(self, net: nn.Sequential, z: Tensor) -> Tensor:
-        x = mlp_features(z)
-        # Cast the (float32) weights to z's dtype and device; a no-op when they match.
-        out = x
-        for layer in net:
-            if isinstance(layer, nn.Linear):
-                w = layer.weight.to(dtype=x.dtype, device=x.device)
-                b = layer.bias.to(dtype=x.dtype, device=x.device)
-                out = torch.nn.functional.linear(out, w, b)
-            else:
-                out = layer(out)
-        return out.squeeze(-1)
+        return apply_mlp(net, mlp_features(z))
 
     def log_normalizer(self, z: Tensor) -> Tensor:
         """``log N(z) ~ mean + std * net(x)``, shape ``(...,)``."""

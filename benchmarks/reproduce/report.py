@@ -1,0 +1,289 @@
+"""Plots and a results table from the run directories the runner left.
+
+Only finished runs (``reproduce.json`` says so) enter curves and numbers;
+planned cells without one are listed as pending, so a partial grid reads as
+partial. Per group (task, algorithm, policy, mode; averaged over seeds):
+
+* the curve of the mean eval return (and, on Wahba, the mean angle error in
+  degrees) against env steps, with a band of +-1 standard deviation over
+  seeds, each seed's curve interpolated onto the first seed's eval steps;
+* the final eval return, success rate and angle error, mean +- std over
+  seeds (population std, ``ddof=0``; a single seed shows no spread);
+* steps to threshold: the first eval step at or above the task's threshold,
+  averaged over the seeds that reach it (with how many did);
+* wall-clock per run (the learner's ``wall_s``, summed over resumed legs);
+* PPO's approximate KL and clip fraction over all training records;
+* the normaliser's |error in log N| against the exact float64 value, median
+  and max over 20000 points uniform on the paper's range ``[-500, 0]^3``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.reproduce.grid import ALGOS, POLICIES, TASKS, Cell
+from benchmarks.reproduce.runner import MARKER, read_marker, relative_to_repo
+
+__all__ = ["RunResult", "load_runs", "normalizer_errors", "write_report"]
+
+
+@dataclass
+class RunResult:
+    """One finished run: its cell, eval curve and training diagnostics."""
+
+    cell: Cell
+    command: str
+    steps: np.ndarray
+    evals: dict[str, np.ndarray]
+    wall_s: float
+    legs: int
+    kl: list[float] = field(default_factory=list)
+    clip_fraction: list[float] = field(default_factory=list)
+
+    @property
+    def final(self) -> dict[str, float]:
+        return {k: float(v[-1]) for k, v in self.evals.items()}
+
+
+_EVAL_KEYS = ("return_mean", "success_rate", "angle_error_deg")
+
+
+def _nan(value: Any) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def load_runs(root: Path, preset: str) -> list[RunResult]:
+    """Every finished run under ``root / preset`` (learner evaluations only)."""
+    out = []
+    base = root / preset
+    if not base.is_dir():
+        return out
+    for directory in sorted(p for p in base.iterdir() if (p / MARKER).is_file()):
+        marker = read_marker(directory)
+        if not marker or not marker.get("finished"):
+            continue
+        evals: dict[int, dict[str, float]] = {}
+        kl, clip = [], []
+        for line in (directory / "metrics.jsonl").read_text().splitlines():
+            if not line.strip():
+                continue
+            record = json.loads(line)
+            if record["kind"] == "eval" and record.get("source") == "learner":
+                evals[int(record["step"])] = {k: _nan(record.get(k)) for k in _EVAL_KEYS}
+            elif record["kind"] == "train" and "train/approx_kl" in record:
+                kl.append(float(record["train/approx_kl"]))
+                clip.append(float(record["train/clip_fraction"]))
+        steps = np.array(sorted(evals), dtype=float)
+        curves = {k: np.array([evals[int(s)][k] for s in steps]) for k in _EVAL_KEYS}
+        out.append(
+            RunResult(
+                Cell(**marker["cell"]),
+                marker["command"],
+                steps,
+                curves,
+                float(marker["wall_s"]),
+                len(marker["legs"]),
+                kl,
+                clip,
+            )
+        )
+    return out
+
+
+def normalizer_errors(n: int = 20_000, seed: int = 0) -> dict[str, tuple[float, float]]:
+    """policy -> (median, max) |error in log N| of its normaliser (float32 in, module doc)."""
+    import torch
+
+    from bpp.normalizers.exact import log_normalizer
+    from bpp.normalizers.paper_mlp import load_paper_normalizer
+
+    g = torch.Generator().manual_seed(seed)
+    z = -500.0 * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    exact = log_normalizer(z)
+    out = {}
+    with torch.no_grad():
+        for policy, value in (
+            ("bpp_exact", log_normalizer(z.float())),
+            ("bpp_paper_mlp", load_paper_normalizer().log_normalizer(z.float())),
+        ):
+            err = (value.double() - exact).abs()
+            out[policy] = (float(err.median()), float(err.max()))
+    return out
+
+
+def _group(runs: Sequence[RunResult]) -> dict[tuple, list[RunResult]]:
+    groups: dict[tuple, list[RunResult]] = defaultdict(list)
+    for run in runs:
+        groups[run.cell.group].append(run)
+    for members in groups.values():
+        members.sort(key=lambda r: r.cell.seed)
+    return groups
+
+
+def _curve(members: Sequence[RunResult], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Steps, mean and std over seeds of ``key``, on the first seed's eval steps."""
+    grid = members[0].steps
+    ys = np.stack([np.interp(grid, r.steps, r.evals[key]) for r in members])
+    return grid, ys.mean(0), ys.std(0)
+
+
+def _order(cell: Cell) -> tuple:
+    return (
+        list(TASKS).index(cell.task),
+        ALGOS.index(cell.algo),
+        cell.mode != "train",
+        POLICIES.index(cell.policy),
+    )
+
+
+_COLORS = {"gpp": "tab:blue", "bpp_exact": "tab:red", "bpp_paper_mlp": "tab:green"}
+
+
+def plot_task(task: str, groups: dict[tuple, list[RunResult]], path: Path) -> bool:
+    """One PNG for ``task``: a column per algorithm, rows return (and Wahba angle error)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mine = {g: m for g, m in groups.items() if g[1] == task}
+    if not mine:
+        return False
+    algos = [a for a in ALGOS if any(g[2] == a for g in mine)]
+    rows = ["return_mean", "angle_error_deg"] if task == "wahba" else ["return_mean"]
+    if task != "wahba" and any(
+        np.isfinite(r.evals["success_rate"]).any() for m in mine.values() for r in m
+    ):
+        rows.append("success_rate")
+    names = {
+        "return_mean": "eval return",
+        "angle_error_deg": "angle error (deg)",
+        "success_rate": "success rate",
+    }
+    fig, axes = plt.subplots(
+        len(rows), len(algos), figsize=(5.2 * len(algos), 3.4 * len(rows)), squeeze=False
+    )
+    for j, algo in enumerate(algos):
+        members_by_group = sorted(
+            ((g, m) for g, m in mine.items() if g[2] == algo), key=lambda gm: _order(gm[1][0].cell)
+        )
+        for i, key in enumerate(rows):
+            ax = axes[i][j]
+            for _, members in members_by_group:
+                cell = members[0].cell
+                x, mean, std = _curve(members, key)
+                style = "--" if cell.mode == "launch" else "-"
+                color = _COLORS[cell.policy]
+                ax.plot(x, mean, style, color=color, label=f"{cell.label} (n={len(members)})")
+                ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.18, lw=0)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(names[key])
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.set_title(f"{task} / {algo.upper()}")
+                ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _pm(values: Sequence[float], digits: int = 2) -> str:
+    v = np.asarray([x for x in values if math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return "—"
+    return f"{v.mean():.{digits}f} ± {v.std():.{digits}f}"
+
+
+def _steps_to(run: RunResult, metric: str, threshold: float) -> float | None:
+    hit = np.nonzero(run.evals[metric] >= threshold)[0]
+    return float(run.steps[hit[0]]) if hit.size else None
+
+
+def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors: dict) -> str:
+    """The markdown results table (one row per group with a finished run)."""
+    counts: dict[tuple, int] = defaultdict(int)
+    for cell in planned:
+        counts[cell.group] += 1
+    header = (
+        "| task | algo | policy | seeds done | final eval return | success rate | "
+        "angle error (deg) | steps to threshold | wall-clock per run (s) | "
+        "log N error median / max | PPO approx KL mean / max | PPO clip fraction mean |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n"
+    )
+    lines = []
+    for group, members in sorted(groups.items(), key=lambda gm: _order(gm[1][0].cell)):
+        cell = members[0].cell
+        task = TASKS[cell.task]
+        finals = [r.final for r in members]
+        reached = [_steps_to(r, task.threshold_metric, task.threshold) for r in members]
+        hits = [s for s in reached if s is not None]
+        steps = f"{np.mean(hits):.0f}" if hits else "—"
+        steps += f" ({len(hits)}/{len(members)})"
+        err = errors.get(cell.policy)
+        err_text = f"{err[0]:.2g} / {err[1]:.3g}" if err else "—"
+        kl = [k for r in members for k in r.kl]
+        clip = [c for r in members for c in r.clip_fraction]
+        lines.append(
+            f"| {cell.task} | {cell.algo.upper()} | {cell.label} "
+            f"| {len(members)}/{max(counts.get(group, 0), len(members))} "
+            f"| {_pm([f['return_mean'] for f in finals])} "
+            f"| {_pm([f['success_rate'] for f in finals])} "
+            f"| {_pm([f['angle_error_deg'] for f in finals], 1)} "
+            f"| {steps} | {np.mean([r.wall_s for r in members]):.0f} | {err_text} "
+            f"| {f'{np.mean(kl):.3g} / {np.max(kl):.3g}' if kl else '—'} "
+            f"| {f'{np.mean(clip):.2f}' if clip else '—'} |"
+        )
+    return header + "\n".join(lines) + "\n"
+
+
+def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, repo: Path) -> Path:
+    """Write ``out/<preset>.md`` and ``out/<preset>_<task>.png``; returns the markdown path."""
+    runs = load_runs(root, preset)
+    groups = _group(runs)
+    done = {r.cell.run_id for r in runs}
+    pending = [c for c in planned if c.run_id not in done]
+    errors = normalizer_errors()
+    out.mkdir(parents=True, exist_ok=True)
+    plots = [t for t in TASKS if plot_task(t, groups, out / f"{preset}_{t}.png")]
+    thresholds = ", ".join(
+        f"{t.name}: {t.threshold_metric} >= {t.threshold:g}" for t in TASKS.values()
+    )
+    status = "complete" if not pending else "PARTIAL"
+    text = [
+        f"# Reproduction results: preset `{preset}` ({status})\n",
+        "Generated by `python -m benchmarks.reproduce --report` from the run directories "
+        f"under `{relative_to_repo(root / preset, repo)}`; do not edit by hand.\n",
+        f"Finished runs: {len(runs)}; planned cells not finished: {len(pending)}. "
+        "Means ± std over the seeds done; only finished runs count.\n",
+        f"Steps to threshold ({thresholds}): the first evaluation at or above it, mean over "
+        "the seeds that reach it (how many did). The normaliser error is |error in log N| "
+        "against the exact float64 value over 20000 points uniform on [-500, 0]^3 "
+        "(float32 input).\n",
+        table(groups, planned, errors),
+    ]
+    for t in plots:
+        text.append(f"![{t}]({preset}_{t}.png)\n")
+    if pending:
+        text.append("## Pending cells\n")
+        text.append("\n".join(f"- `{c.run_id}`" for c in pending) + "\n")
+    text.append("## Commands\n")
+    text.append(
+        "Each finished run's command, from the repository root (continued with `--resume` "
+        "where it took several legs):\n"
+    )
+    for run in sorted(runs, key=lambda r: (_order(r.cell), r.cell.seed)):
+        legs = f" ({run.legs} legs)" if run.legs > 1 else ""
+        text.append(f"- `{run.cell.run_id}`{legs}: `{run.command}`")
+    path = out / f"{preset}.md"
+    path.write_text("\n".join(text) + "\n")
+    return path
