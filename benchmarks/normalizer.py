@@ -18,7 +18,7 @@ Also the two learned normalisers over the paper's range: the shipped
 regressing N itself), |error in log N| against the exact float64 value (itself
 accurate to about 1e-11) over ``--paper-points`` points uniform on ``[-500, 0]^3``.
 
-Run: python benchmarks/normalizer.py [--points 300] [--paper-points 100000]
+Run: python benchmarks/normalizer.py [--points 300] [--paper-points 100000] [--learned-only]
 """
 
 from __future__ import annotations
@@ -97,9 +97,15 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=300)
     parser.add_argument("--paper-points", type=int, default=100_000)
     parser.add_argument("--skip-accuracy", action="store_true")
+    parser.add_argument(
+        "--learned-only", action="store_true", help="only the learned normalisers' errors"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     mlp_normalizer = load_shipped_normalizer()
+    if args.learned_only:
+        paper_range_errors(args.paper_points, mlp_normalizer)
+        return
 
     if not args.skip_accuracy:
         check_reference()

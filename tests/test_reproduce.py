@@ -1,0 +1,137 @@
+"""benchmarks/reproduce: the grid's commands, the runner's resume logic, a smoke run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks.reproduce.__main__ import main
+from benchmarks.reproduce.grid import Cell, make_cells
+from benchmarks.reproduce.runner import MARKER, cell_state, run_cells
+from services.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+# A few hundred steps: SAC learns from step 64, PPO rolls out 16 x 8 envs.
+TINY = [
+    "total_steps=256",
+    "eval_every=128",
+    "eval_episodes=20",
+    "checkpoint_every=128",
+    "log_every=128",
+    "sac.learning_starts=64",
+    "ppo.n_steps=16",
+]
+
+
+def _args(root: Path, out: Path, extra: list[str]) -> list[str]:
+    args = ["--tasks", "wahba", "--seeds", "0", "--root", str(root), "--out", str(out)]
+    args += ["--algos", "sac,ppo", "--policies", "gpp"]
+    for item in extra:
+        args += ["--set", item]
+    return args
+
+
+def test_cells_order_and_commands() -> None:
+    cells = make_cells("cpu", ["wahba"], ["sac"], ["gpp", "bpp_paper_mlp"], [0, 1], [0])
+    assert [c.run_id for c in cells] == [
+        "wahba-sac-gpp-s0",
+        "wahba-sac-bpp_paper_mlp-s0",
+        "wahba-sac-gpp-s1",
+        "wahba-sac-bpp_paper_mlp-s1",
+        "wahba-sac-bpp_exact-s0-launch2",
+    ]
+    paper = cells[1].command(REPO, Path("runs/x"), ["seed=7", "total_steps=99"])
+    assert paper[:3] == ["train", "--config", "configs/wahba_sac_bpp.yaml"]
+    sets = [paper[i + 1] for i, a in enumerate(paper) if a == "--set"]
+    # The caller's override replaces the preset's in place; the cell's identity wins.
+    assert "total_steps=99" in sets and "total_steps=15000" not in sets
+    assert "seed=0" in sets and "seed=7" not in sets
+    assert "head.normalizer=paper_mlp" in sets
+    config = load_config(REPO / "configs/wahba_sac_bpp.yaml", sets)
+    assert config.head.normalizer == "paper_mlp" and config.run_id == "wahba-sac-bpp_paper_mlp-s0"
+    launch = cells[-1].command(REPO, Path("runs/x"), router="tcp/127.0.0.1:7000")
+    assert launch[:5] == ["launch", "--actors", "2", "--router", "tcp/127.0.0.1:7000"]
+    with pytest.raises(ValueError, match="needs a router"):
+        cells[-1].command(REPO, Path("runs/x"))
+
+
+def test_make_cells_rejects_unknown_names() -> None:
+    with pytest.raises(ValueError, match="unknown policy 'bpp'"):
+        make_cells("cpu", ["wahba"], ["sac"], ["bpp"], [0])
+    with pytest.raises(ValueError, match="unknown preset"):
+        make_cells("gpu", ["wahba"], ["sac"], ["gpp"], [0])
+    with pytest.raises(ValueError, match="launch cells are Wahba SAC"):
+        make_cells("cpu", ["wahba"], ["ppo"], ["gpp"], [0], [0])
+
+
+def test_cell_state_from_the_directory(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert cell_state(run, 100) == "fresh"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("")
+    assert cell_state(run, 100) == "restart"  # a run without a checkpoint starts over
+    (run / "checkpoints" / "step_1").mkdir(parents=True)
+    (run / "checkpoints" / "step_1" / "state.json").write_text("")
+    (run / "checkpoints" / "latest").write_text("step_1")
+    assert cell_state(run, 100) == "resume"
+    (run / MARKER).write_text(json.dumps({"finished": True, "steps": 100}))
+    assert cell_state(run, 100) == "done"
+    assert cell_state(run, 200) == "resume"  # a raised budget continues the finished run
+
+
+def test_config_variables_in_the_environment_are_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("BPP_SEED", "3")
+    with pytest.raises(ValueError, match="seed=3"):
+        run_cells(make_cells("cpu", ["wahba"], ["sac"], ["gpp"], [0]), tmp_path, REPO)
+
+
+@pytest.mark.slow
+def test_runner_end_to_end_resumes_and_skips(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, out = tmp_path / "runs", tmp_path / "results"
+    assert main(_args(root, out, TINY)) == 0
+    first = capsys.readouterr().out
+    assert first.count(": fresh: bpp train") == 2
+    table = (out / "cpu.md").read_text()
+    assert "(complete)" in table
+    assert "| wahba | SAC | GPP | 1/1 |" in table and "| wahba | PPO | GPP | 1/1 |" in table
+    png = out / "cpu_wahba.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # Finished runs are skipped: no new leg, the report is rewritten from the directories.
+    png.unlink()
+    assert main(_args(root, out, TINY)) == 0
+    assert capsys.readouterr().out.count("done, skipped") == 2
+    assert png.is_file()
+    marker = json.loads((root / "cpu" / "wahba-sac-gpp-s0" / MARKER).read_text())
+    assert len(marker["legs"]) == 1 and marker["steps"] == 256
+
+    # A raised budget resumes the SAC run from its checkpoint to the new end.
+    extended = [*_args(root, out, [*TINY, "total_steps=320"]), "--algos", "sac", "--no-report"]
+    assert main(extended) == 0
+    assert ": resume: bpp train" in capsys.readouterr().out
+    marker = json.loads((root / "cpu" / "wahba-sac-gpp-s0" / MARKER).read_text())
+    assert [leg["state"] for leg in marker["legs"]] == ["fresh", "resume"]
+    assert marker["steps"] == 320 and marker["legs"][1]["command"].endswith("--resume")
+
+
+def test_report_only_lists_pending_cells(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    args = ["--report", "--tasks", "wahba", "--algos", "sac", "--seeds", "0"]
+    assert main([*args, "--root", str(tmp_path / "none"), "--out", str(out)]) == 0
+    text = (out / "cpu.md").read_text()
+    assert "(PARTIAL)" in text and "Finished runs: 0; planned cells not finished: 3" in text
+    assert "- `wahba-sac-bpp_paper_mlp-s0`" in text
+    assert not list(out.glob("*.png"))
+
+
+def test_cell_label() -> None:
+    assert Cell("cpu", "wahba", "sac", "bpp_exact", 0, "launch").label == (
+        "BPP-exact (launch, 2 actors)"
+    )
