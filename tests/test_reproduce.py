@@ -9,6 +9,7 @@ import pytest
 
 from benchmarks.reproduce.__main__ import main
 from benchmarks.reproduce.grid import Cell, make_cells
+from benchmarks.reproduce.report import verdict
 from benchmarks.reproduce.runner import MARKER, cell_state, run_cells
 from services.config import load_config
 
@@ -135,3 +136,10 @@ def test_cell_label() -> None:
     assert Cell("cpu", "wahba", "sac", "bpp_exact", 0, "launch").label == (
         "BPP-exact (launch, 2 actors)"
     )
+
+
+def test_verdict_compares_by_std_bands() -> None:
+    assert verdict([-0.2, -0.3], [-4.0, -4.2]) == "better (±1 std bands apart)"
+    assert verdict([-4.0, -4.2], [-0.2, -0.3]) == "worse (±1 std bands apart)"
+    assert verdict([-1.0, -3.0], [-2.0, -2.5]) == "higher, within noise (bands overlap)"
+    assert verdict([-2.0, -2.5], [-1.0, -3.0]) == "lower, within noise (bands overlap)"

@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.reproduce.grid import ALGOS, POLICIES, TASKS, Cell
+from benchmarks.reproduce.grid import ALGOS, POLICIES, POLICY_LABELS, TASKS, Cell
 from benchmarks.reproduce.runner import MARKER, read_marker, relative_to_repo
 
-__all__ = ["RunResult", "load_runs", "normalizer_errors", "write_report"]
+__all__ = ["RunResult", "comparisons", "load_runs", "normalizer_errors", "verdict", "write_report"]
 
 
 @dataclass
@@ -246,6 +246,47 @@ def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors:
     return header + "\n".join(lines) + "\n"
 
 
+#: The comparisons the reproduction is about: (better-claimed, baseline).
+COMPARISONS = (("bpp_exact", "gpp"), ("bpp_paper_mlp", "gpp"), ("bpp_exact", "bpp_paper_mlp"))
+
+
+def verdict(a: Sequence[float], b: Sequence[float]) -> str:
+    """Whether final returns ``a`` beat ``b``: by the +-1 std bands over seeds."""
+    ma, sa, mb, sb = np.mean(a), np.std(a), np.mean(b), np.std(b)
+    if ma - sa > mb + sb:
+        return "better (±1 std bands apart)"
+    if mb - sb > ma + sa:
+        return "worse (±1 std bands apart)"
+    return f"{'higher' if ma > mb else 'lower'}, within noise (bands overlap)"
+
+
+def comparisons(groups: dict[tuple, list[RunResult]]) -> str:
+    """A markdown table of :data:`COMPARISONS` per task and algorithm (2+ seeds each)."""
+    rows = []
+    by_key = {(g[1], g[2], g[3]): m for g, m in groups.items() if g[4] == "train"}
+    for task in TASKS:
+        for algo in ALGOS:
+            for a, b in COMPARISONS:
+                ra, rb = by_key.get((task, algo, a)), by_key.get((task, algo, b))
+                if not ra or not rb or min(len(ra), len(rb)) < 2:
+                    continue
+                fa = [r.final["return_mean"] for r in ra]
+                fb = [r.final["return_mean"] for r in rb]
+                same = {r.cell.seed for r in ra} == {r.cell.seed for r in rb}
+                rows.append(
+                    f"| {task} | {algo.upper()} | {POLICY_LABELS[a]} vs {POLICY_LABELS[b]} "
+                    f"| {len(ra)} vs {len(rb)}{' (same seeds)' if same else ''} "
+                    f"| {np.mean(fa) - np.mean(fb):+.2f} | {verdict(fa, fb)} |"
+                )
+    if not rows:
+        return "No comparison yet: each side needs at least 2 finished seeds.\n"
+    header = (
+        "| task | algo | comparison | seeds | difference of mean final returns | verdict |\n"
+        "| --- | --- | --- | --- | --- | --- |\n"
+    )
+    return header + "\n".join(rows) + "\n"
+
+
 def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, repo: Path) -> Path:
     """Write ``out/<preset>.md`` and ``out/<preset>_<task>.png``; returns the markdown path."""
     runs = load_runs(root, preset)
@@ -270,6 +311,10 @@ def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, re
         "against the exact float64 value over 20000 points uniform on [-500, 0]^3 "
         "(float32 input).\n",
         table(groups, planned, errors),
+        "## Comparisons\n",
+        "Final eval returns, mean ± std over seeds: *better* where the ±1 std bands do not "
+        "overlap.\n",
+        comparisons(groups),
     ]
     for t in plots:
         text.append(f"![{t}]({preset}_{t}.png)\n")

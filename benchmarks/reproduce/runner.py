@@ -109,7 +109,8 @@ def run_cell(
 ) -> State:
     """Run (or skip, or resume) ``cell``; returns the state it was found in.
 
-    Raises ``RuntimeError`` if the leg's process exits non-zero (its log names the cause).
+    Raises ``RuntimeError`` if the leg ends (non-zero exit, or stopped) before
+    ``total_steps``; its log names the cause.
     """
     output_dir = relative_to_repo(root / cell.preset, repo)
     directory = run_dir(cell, root)
@@ -151,13 +152,17 @@ def run_cell(
     leg["rc"] = rc
     leg["wall_s"] = time.monotonic() - start
     record = final_eval(directory)
-    if rc == 0 and record is not None:
+    # A launch stopped early exits 0 too: finished means the whole budget was trained.
+    if rc == 0 and record is not None and int(record["step"]) >= config.total_steps:
         marker["finished"] = True
         marker["steps"] = int(record["step"])
         marker["wall_s"] = float(record["wall_s"])
     _write_marker(directory, marker)
-    if rc != 0:
-        raise RuntimeError(f"{cell.run_id}: bpp exited {rc}; see {logs / (cell.run_id + '.log')}")
+    if not marker["finished"]:
+        raise RuntimeError(
+            f"{cell.run_id}: bpp exited {rc} before total_steps; "
+            f"see {logs / (cell.run_id + '.log')}"
+        )
     log(f"[reproduce] {cell.run_id}: finished in {leg['wall_s']:.0f} s")
     return state
 
