@@ -1,8 +1,10 @@
 """What a Bingham distribution needs from a normaliser.
 
-Two implementations exist: the exact one (:mod:`bpp.normalizers.exact`, the
-default) and the paper's learned approximation
-(:class:`bpp.normalizers.mlp.MLPNormalizer`, kept for ablations).
+Three implementations exist: the exact one (:mod:`bpp.normalizers.exact`, the
+default) and two learned approximations kept for ablations: a paper-style net
+fitted to ``log N`` (:class:`bpp.normalizers.mlp.MLPNormalizer`) and the
+paper's own design, a net regressing ``N``
+(:class:`bpp.normalizers.paper_mlp.PaperMLPNormalizer`).
 """
 
 from __future__ import annotations

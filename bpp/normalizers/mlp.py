@@ -38,7 +38,8 @@ log-uniform set (``|z_i|`` in ``[1e-3, 500]``) median 0.030, p99 0.19, max 0.38;
 ``log N(0)`` is off by 0.040. The learned ``b`` keeps the sampler's acceptance
 rate at >= 0.92 (uniform set) and >= 0.86 (log-uniform set) of the optimal
 ``b``'s, median 1.00. For comparison docs/design.md measured the paper's own net
-(predicting ``N``) at median 0.12, max 1.1.
+(predicting ``N``) at median 0.12, max 1.1; :mod:`bpp.normalizers.paper_mlp`
+reproduces that design.
 
 Gradients of ``log N`` come from autograd through the net, so they are the
 net's, not the exact second moments: that, with the error above, is the
