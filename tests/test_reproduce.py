@@ -128,7 +128,7 @@ def test_report_only_lists_pending_cells(tmp_path: Path) -> None:
     assert main([*args, "--root", str(tmp_path / "none"), "--out", str(out)]) == 0
     text = (out / "cpu.md").read_text()
     assert "(PARTIAL)" in text and "Finished runs: 0; planned cells not finished: 3" in text
-    assert "- `wahba-sac-bpp_paper_mlp-s0`" in text
+    assert "- wahba SAC BPP-paper-MLP: seeds 0" in text
     assert not list(out.glob("*.png"))
 
 

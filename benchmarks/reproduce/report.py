@@ -201,6 +201,8 @@ def _pm(values: Sequence[float], digits: int = 2) -> str:
     v = np.asarray([x for x in values if math.isfinite(x)], dtype=float)
     if v.size == 0:
         return "—"
+    if v.size == 1:  # one seed has no spread to show
+        return f"{v[0]:.{digits}f}"
     return f"{v.mean():.{digits}f} ± {v.std():.{digits}f}"
 
 
@@ -320,7 +322,15 @@ def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, re
         text.append(f"![{t}]({preset}_{t}.png)\n")
     if pending:
         text.append("## Pending cells\n")
-        text.append("\n".join(f"- `{c.run_id}`" for c in pending) + "\n")
+        text.append("Planned, not finished (a run directory may hold a run in progress):\n")
+        by_group: dict[tuple, list[Cell]] = defaultdict(list)
+        for cell in pending:
+            by_group[cell.group].append(cell)
+        for members in sorted(by_group.values(), key=lambda m: _order(m[0])):
+            c = members[0]
+            seeds = ", ".join(str(m.seed) for m in members)
+            text.append(f"- {c.task} {c.algo.upper()} {c.label}: seeds {seeds}")
+        text.append("")
     text.append("## Commands\n")
     text.append(
         "Each finished run's command, from the repository root (continued with `--resume` "
