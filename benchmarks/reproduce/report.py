@@ -147,8 +147,11 @@ def _order(cell: Cell) -> tuple:
 _COLORS = {"gpp": "tab:blue", "bpp_exact": "tab:red", "bpp_paper_mlp": "tab:green"}
 
 
-def plot_task(task: str, groups: dict[tuple, list[RunResult]], path: Path) -> bool:
-    """One PNG for ``task``: a column per algorithm, rows return (and Wahba angle error)."""
+def plot_task(task: str, groups: dict[tuple, list[RunResult]], path: Path, title: str) -> bool:
+    """One PNG for ``task``: a column per algorithm, rows return (and Wahba angle error).
+
+    Returns False (and writes nothing) when no run of ``task`` has finished.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -190,6 +193,7 @@ def plot_task(task: str, groups: dict[tuple, list[RunResult]], path: Path) -> bo
             if i == 0:
                 ax.set_title(f"{task} / {algo.upper()}")
                 ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -297,7 +301,10 @@ def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, re
     pending = [c for c in planned if c.run_id not in done]
     errors = normalizer_errors()
     out.mkdir(parents=True, exist_ok=True)
-    plots = [t for t in TASKS if plot_task(t, groups, out / f"{preset}_{t}.png")]
+    title = f"preset {preset}: " + (
+        "complete grid" if not pending else f"PARTIAL grid, {len(runs)} finished runs"
+    )
+    plots = [t for t in TASKS if plot_task(t, groups, out / f"{preset}_{t}.png", title)]
     thresholds = ", ".join(
         f"{t.name}: {t.threshold_metric} >= {t.threshold:g}" for t in TASKS.values()
     )
