@@ -532,7 +532,14 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
             30,
             "the resumed learner to train on",
         )
-        time.sleep(1.0)  # everyone's next metrics
+        # The gaps are counted when each actor's first batch after the resume arrives (the
+        # resumed learner may first train its backlog on the restored replay alone).
+        received = meta["ingest"]["received_by"]
+        wait_for(
+            lambda: all(watch.get("learner", f"received/{n}") > received.get(n, 0) for n in actors),
+            30,
+            "a batch from each actor at the resumed learner",
+        )
         dropped_while_down = sum(watch.get(n, "dropped/no_learner") for n in actors)
         lost = watch.get("learner", "lost/gaps") - meta["ingest"]["lost_gaps"]
         assert lost >= dropped_while_down > 0

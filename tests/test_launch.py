@@ -318,8 +318,9 @@ def test_the_dashboard_starts_before_the_learner_and_stops_after_it(fakes: Fakes
     )
     result = _run_bounded(launcher)
     assert (result.status, result.reason) == (0, "finished")
-    started = [w[1] for w in fakes.of("start")]
-    assert started.index("dashboard") < started.index("learner")  # sees the first evaluation
+    log = out.getvalue().splitlines()
+    started = [line.split()[2] for line in log if line.startswith("[launch] started ")]
+    assert started == ["router", "dashboard", "learner", "actor0"]  # sees the first evaluation
     assert [w[1] for w in fakes.of("term")] == ["actor0", "dashboard", "router"]
     assert "[launch] dashboard stopped (status 0)" in out.getvalue()
     assert not any(_alive(pid) for pid in fakes.pids())
