@@ -148,6 +148,11 @@ class MetricsWatch:
         with self._lock:
             return self.latest.get(source, {}).get(key, default)
 
+    def latest_of(self, source: str) -> dict[str, float]:
+        """All values of ``source``'s latest metrics frame (one frame: consistent together)."""
+        with self._lock:
+            return dict(self.latest.get(source, {}))
+
     def close(self) -> None:
         self._sub.undeclare()
         self.session.close()

@@ -436,6 +436,16 @@ def test_late_learner_failing_env_and_router_restart(procs, tmp_path, free_port)
         watch.close()
 
 
+def _books(watch: MetricsWatch, actor: str) -> tuple[float, float, float]:
+    """An actor's env steps, batches numbered and batches dropped for want of a learner."""
+    values = watch.latest_of(actor)
+    return (
+        values.get("steps", 0.0),
+        values.get("batches_sent", 0.0),
+        values.get("dropped/no_learner", 0.0),
+    )
+
+
 @pytest.mark.slow
 def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, free_port):
     """A checkpoint directory that cannot be written: the learner logs it and trains on, the
@@ -490,13 +500,21 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
             wait_for(lambda n=n: "is gone; dropping batches" in procs.log(n), 10, f"{n} notices")
             for n in actors
         )
-        steps = {n: watch.get(n, "steps") for n in actors}
+        wait_for(  # a metrics frame of each actor from after its notice
+            lambda: all(watch.get(n, "dropped/no_learner") > 0 for n in actors), 10, "drops"
+        )
+        books = {n: _books(watch, n) for n in actors}
         time.sleep(3.0)
         for n in actors:
             assert procs.procs[n].poll() is None, procs.log(n)
-            assert watch.get(n, "steps") > steps[n]  # stepping on
-            assert watch.get(n, "dropped/no_learner") > 0  # and counting what it drops
-            assert rss_mb(procs.procs[n].pid) - rss_before[n] < 5.0
+            steps, sent, dropped = (b - a for a, b in zip(books[n], _books(watch, n), strict=True))
+            assert steps > 0 and sent > 0  # stepping on
+            # Nothing is buffered: every batch made while no learner lives is dropped and
+            # counted (one may be between its numbering and its drop in a metrics frame).
+            assert 0 <= sent - dropped <= 1, (sent, dropped)
+            # A crash guard only: a young actor's RSS grows by tens of MiB while torch warms
+            # up (see the soak), which hides any buffering; the books above do not.
+            assert rss_mb(procs.procs[n].pid) - rss_before[n] < 64.0
 
         procs.start("learner2", "learner", *cfg, "--resume")
         t_start = time.monotonic()
