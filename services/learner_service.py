@@ -232,6 +232,16 @@ class _Ingest:
                 self.cond.wait(timeout_s)
 
 
+def _with_defaults(saved: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config with the defaults of fields added since it was written, so that
+    a field new to the code does not count as a change; as saved where it no longer validates
+    (then the comparison names what differs)."""
+    try:
+        return RunConfig.model_validate(saved).model_dump(mode="json")
+    except ValueError:
+        return dict(saved)
+
+
 class LearnerService:
     """The learner, its ingest path, its outputs and its schedules; see the module docstring.
 
@@ -322,7 +332,7 @@ class LearnerService:
 
     def _restore(self, checkpoint: Path) -> None:
         state, meta = load_checkpoint(checkpoint)
-        saved, current = meta["config"], self.config.model_dump(mode="json")
+        saved, current = _with_defaults(meta["config"]), self.config.model_dump(mode="json")
         changed = sorted(
             k
             for k in set(saved) | set(current)

@@ -128,6 +128,18 @@ def test_resume_refuses_a_changed_config_and_a_fresh_run_refuses_an_old_one(tmp_
     assert summary["steps"] == 32
 
 
+def test_resume_takes_a_checkpoint_from_before_a_config_field_existed(tmp_path):
+    """A field added to the code since the checkpoint (saved config without it) takes its
+    default: not a change that refuses the resume."""
+    torch.set_num_threads(1)
+    train(tiny(tmp_path, "sac", total_steps=32))
+    (document,) = (tmp_path / "run" / "checkpoints").glob("step_*/state.json")
+    saved = json.loads(document.read_text())
+    del saved["metadata"]["config"]["env"]["fault_at_step"]  # as written before it existed
+    document.write_text(json.dumps(saved))
+    assert train(tiny(tmp_path, "sac", total_steps=64), resume=True)["steps"] == 64
+
+
 def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
     torch.set_num_threads(1)
     config = tmp_path / "c.yaml"
