@@ -59,11 +59,13 @@ class Procs:
         self.tmp = tmp
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, *args: str, module: bool = True) -> subprocess.Popen:
+        """``python -m services.cli *args``, or with ``module=False`` the command ``args``."""
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+        command = [sys.executable, "-m", "services.cli", *args] if module else list(args)
         with open(self.tmp / f"{name}.log", "w") as log:  # the child keeps its own copy
             proc = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *args],
+                command,
                 cwd=ROOT,
                 stdout=log,
                 stderr=subprocess.STDOUT,

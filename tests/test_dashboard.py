@@ -7,12 +7,9 @@ is bounded. The browser test saves its screenshot under ``test-artifacts/`` (git
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -26,6 +23,8 @@ import pytest
 import torch
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk is not installed")
+
+from service_procs import wait_for  # noqa: E402
 
 from services.config import validate_config  # noqa: E402
 from services.dashboard import Dashboard, DashboardService, Outputs, open_recording  # noqa: E402
@@ -293,59 +292,6 @@ def test_the_learner_probes_on_schedule_when_an_eval_actor_evaluates(tmp_path):
 
 
 # ---- processes ------------------------------------------------------------------------
-class Procs:
-    """Processes started by a test, each in its own process group; all ended at exit."""
-
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-
-    def start(self, name: str, *args: str, module: bool = True) -> subprocess.Popen:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
-        command = [sys.executable, "-m", "services.cli", *args] if module else list(args)
-        with open(self.tmp / f"{name}.log", "w") as log:
-            proc = subprocess.Popen(
-                command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
-                start_new_session=True,
-            )  # fmt: skip
-        self.procs[name] = proc
-        return proc
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text()
-
-    def stop(self, name: str, timeout_s: float = 20.0) -> int:
-        proc = self.procs[name]
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            return proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            return proc.wait(5)
-
-    def close(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
-
-
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path)
-    yield p
-    p.close()
-
-
-def wait_for(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.mark.slow
@@ -388,7 +334,7 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
     except subprocess.TimeoutExpired:
         raise AssertionError("bpp launch did not finish:\n" + procs.log("launch")) from None
     assert launch.returncode == 0, procs.log("launch")
-    assert procs.stop("dashboard") == 0, procs.log("dashboard")
+    assert procs.stop("dashboard", timeout_s=20.0) == 0, procs.log("dashboard")
     assert "dashboard: closed" in procs.log("dashboard")
     rows = read_rrd(rrd)
     for actor in ("actor0", "actor1"):
