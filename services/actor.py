@@ -324,17 +324,21 @@ class Actor:
         return True
 
     def random_actions(self) -> np.ndarray:
-        """``(E, a)`` uniform actions: uniform on the action box, and for a Bingham head a
-        uniform unit quaternion (a normalised Gaussian 4-vector) in the rotation slot."""
+        """``(E, a)`` uniform actions: uniform on the action box, and for a head that acts
+        with unit quaternions a uniform one (a normalised Gaussian 4-vector) in the rotation
+        slot; the tangent head's have ``w >= 0``, as its own actions do."""
         space = self.action_space
         low, high = space.low.astype(np.float64), space.high.astype(np.float64)
         if not (np.isfinite(low).all() and np.isfinite(high).all()):
             raise ValueError("uniform warm-up actions need a bounded action space")
         a = self.rng.uniform(low, high, size=(self.n_envs, low.shape[0]))
-        if self.config.head.is_bingham:
+        head = self.config.head
+        if head.unit_quaternion_actions and head.rotation_slot is not None:
             q = self.rng.standard_normal((self.n_envs, 4))
-            rot = slice(0, 4) if self.config.head.kind == "bpp_rotation" else slice(3, 7)
-            a[:, rot] = q / np.linalg.norm(q, axis=1, keepdims=True)
+            q /= np.linalg.norm(q, axis=1, keepdims=True)
+            if not head.is_bingham:
+                q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+            a[:, head.rotation_slot] = q
         return a.astype(np.float32)
 
     def _policy_actions(

@@ -57,8 +57,36 @@ HeadKind = Literal[HEAD_KINDS]  # type: ignore[valid-type]
 #: Head kinds per environment family: a rotation head acts on Wahba's
 #: quaternion, a pose head on the ManiSkill tasks' 8-D pose; the box kinds
 #: (``gaussian``, ``tanh_gaussian``) fit any bounded Box action.
-_ROTATION_KINDS = ("bpp_rotation", "gpp_rotation", "gpp_rotation_tanh")
-_POSE_KINDS = ("bpp_pose", "bpp_pose_tanh", "gpp_pose", "gpp_pose_tanh")
+_ROTATION_KINDS = ("bpp_rotation", "gpp_rotation", "gpp_rotation_tanh", "gpp_tangent")
+_POSE_KINDS = (
+    "bpp_pose",
+    "bpp_pose_tanh",
+    "gpp_pose",
+    "gpp_pose_tanh",
+    "gpp_tangent_pose",
+    "gpp_tangent_pose_tanh",
+)
+#: Kinds whose rotation action is a unit quaternion (a Bingham's, or the tangent head's
+#: exponential map, w >= 0); the GPP kinds act with a raw 4-vector instead.
+_UNIT_QUATERNION_KINDS = (
+    "bpp_rotation",
+    "bpp_pose",
+    "bpp_pose_tanh",
+    "gpp_tangent",
+    "gpp_tangent_pose",
+    "gpp_tangent_pose_tanh",
+)
+#: Bingham options and their defaults: set on any other kind, they are an error.
+_BINGHAM_OPTIONS = {
+    "z_max": 500.0,
+    "normalizer": "exact",
+    "rsample_grad": "unbiased",
+    "mode_first": False,
+    "align_samples": True,
+    "z_bound": "clamp",
+    "frame": "gram_schmidt",
+    "frame_offset": 0.0,
+}
 _BOX_KINDS = ("gaussian", "tanh_gaussian")
 
 
@@ -74,8 +102,10 @@ class HeadConfig(BaseModel):
     kind: HeadKind = Field(
         "bpp_rotation",
         description="Head kind. Wahba: bpp_rotation, gpp_rotation (PPO), gpp_rotation_tanh "
-        "(SAC). ManiSkill: bpp_pose / gpp_pose (PPO), bpp_pose_tanh / gpp_pose_tanh (SAC). "
-        "Any bounded Box: gaussian, tanh_gaussian (bounds from the env's action space).",
+        "(SAC), gpp_tangent (a Gaussian rotation vector, SAC and PPO). ManiSkill: bpp_pose / "
+        "gpp_pose / gpp_tangent_pose (PPO), bpp_pose_tanh / gpp_pose_tanh / "
+        "gpp_tangent_pose_tanh (SAC). Any bounded Box: gaussian, tanh_gaussian (bounds from "
+        "the env's action space).",
     )
     z_max: float = Field(
         500.0, gt=0, description="Bingham kinds only: cap on the dispersion magnitudes |z|."
@@ -103,28 +133,54 @@ class HeadConfig(BaseModel):
         "(q . mode >= 0): the same rotation and density, one sign per rotation for the critic. "
         "false: either sign, as the sampler draws it.",
     )
+    z_bound: Literal["clamp", "restoring"] = Field(
+        "clamp",
+        description="Bingham kinds only: how |z| <= z_max is kept. 'clamp' (the paper's): "
+        "max(z, -z_max), zero gradient beyond the cap, so a policy there gets no entropy "
+        "gradient; 'restoring': the same values, the gradient passed through the cap, and "
+        "outputs beyond it pulled back by a penalty's gradient.",
+    )
+    frame: Literal["gram_schmidt", "polar"] = Field(
+        "gram_schmidt",
+        description="Bingham kinds only: the map from 16 outputs to the orthogonal frame M. "
+        "'gram_schmidt' (the paper's) or 'polar' (the nearest orthogonal matrix, by SVD).",
+    )
+    frame_offset: float = Field(
+        0.0,
+        allow_inf_nan=False,
+        description="Bingham kinds only: the frame map's input is the 16 outputs plus "
+        "frame_offset * I (1: unit scale from the start; 0: the paper's, at PPO's 0.01 "
+        "output scale each update turns the frame 100 times further).",
+    )
 
     @model_validator(mode="after")
     def _options_fit_kind(self) -> HeadConfig:
-        if "bpp" not in self.kind and (
-            self.z_max != 500.0
-            or self.normalizer != "exact"
-            or self.rsample_grad != "unbiased"
-            or self.mode_first
-            or not self.align_samples
-        ):
-            raise ValueError(
-                "z_max, normalizer, rsample_grad, mode_first and align_samples apply to Bingham"
-                f" kinds only, not {self.kind!r}"
-            )
+        if not self.is_bingham:
+            changed = [k for k, v in _BINGHAM_OPTIONS.items() if getattr(self, k) != v]
+            if changed:
+                raise ValueError(
+                    f"{', '.join(changed)} apply to Bingham kinds only, not {self.kind!r}"
+                )
         if self.kind not in _POSE_KINDS and not self.gripper:
             raise ValueError(f"gripper=false applies to pose kinds only, not {self.kind!r}")
         return self
 
     @property
     def is_bingham(self) -> bool:
-        """Whether the rotation part is a Bingham distribution (its warm-up actions differ)."""
+        """Whether the rotation part is a Bingham distribution."""
         return self.kind.startswith("bpp_")
+
+    @property
+    def unit_quaternion_actions(self) -> bool:
+        """Whether the rotation action is a unit quaternion (its warm-up actions differ)."""
+        return self.kind in _UNIT_QUATERNION_KINDS
+
+    @property
+    def rotation_slot(self) -> slice | None:
+        """Where the action holds the rotation's quaternion; None for the box kinds."""
+        if self.kind in _ROTATION_KINDS:
+            return slice(0, 4)
+        return slice(3, 7) if self.kind in _POSE_KINDS else None
 
 
 class TransportConfig(BaseModel):

@@ -100,6 +100,7 @@ _TARGET_COLORS = np.array([[255, 190, 190], [190, 255, 190], [190, 210, 255]], d
 _DISPERSION_NAMES = {
     "bingham": ("z1", "z2", "z3"),
     "gaussian": ("std_w", "std_x", "std_y", "std_z"),
+    "tangent": ("std_rx", "std_ry", "std_rz"),
 }
 
 

@@ -46,7 +46,8 @@ policy at one fixed observation::
     mode        (4,)     float32   unit quaternion
     target      (K, 4)   float32   K = 1: the task's target rotation; K = 0: none
     dispersion  (D,)     float32   Bingham: z (D = 3, z1 <= z2 <= z3 <= 0);
-                                   Gaussian: the 4 standard deviations (D = 4, > 0)
+                                   Gaussian: the 4 standard deviations (D = 4, > 0);
+                                   tangent: the rotation vector's 3 (D = 3, > 0)
     ee_achieved (T, 7)   float32   ManiSkill: the TCP pose (x, y, z, qw, qx, qy, qz, base
                                    frame) before each control step of the evaluation's
                                    first episode; T = 0 elsewhere
@@ -435,7 +436,7 @@ class MetricsReport:
 #: Largest ``| 1 - ||q|| |`` of a probe's quaternions (float32 rounding of normalised ones).
 PROBE_UNIT_TOLERANCE = 1e-4
 #: Dispersion sizes by head family.
-PROBE_DISPERSIONS = {"bingham": 3, "gaussian": 4}
+PROBE_DISPERSIONS = {"bingham": 3, "gaussian": 4, "tangent": 3}
 #: A probe's arrays, in their order on the wire.
 PROBE_ARRAYS = ("samples", "mode", "target", "dispersion", "ee_achieved", "ee_target")
 
@@ -444,8 +445,8 @@ PROBE_ARRAYS = ("samples", "mode", "target", "dispersion", "ee_achieved", "ee_ta
 class PolicyProbe:
     """The policy's rotation distribution at a fixed probe observation, at one evaluation.
 
-    ``head`` is ``"bingham"`` or ``"gaussian"`` (the family of the rotation
-    part); ``step``, ``policy_version`` and ``incarnation`` say when and which
+    ``head`` is ``"bingham"``, ``"gaussian"`` or ``"tangent"`` (the family of the
+    rotation part); ``step``, ``policy_version`` and ``incarnation`` say when and which
     weights. Arrays: see the module docstring. Every quaternion has unit norm
     within :data:`PROBE_UNIT_TOLERANCE`.
     """
@@ -454,7 +455,7 @@ class PolicyProbe:
     step: int
     policy_version: int
     incarnation: int
-    head: Literal["bingham", "gaussian"]
+    head: Literal["bingham", "gaussian", "tangent"]
     samples: np.ndarray
     mode: np.ndarray
     target: np.ndarray
@@ -473,7 +474,9 @@ class PolicyProbe:
         _check_int(owner, "policy_version", self.policy_version, 0)
         _check_int(owner, "incarnation", self.incarnation, 0)
         if self.head not in PROBE_DISPERSIONS:
-            raise ValueError(f"{owner}.head must be 'bingham' or 'gaussian', got {self.head!r}")
+            raise ValueError(
+                f"{owner}.head must be one of {', '.join(PROBE_DISPERSIONS)}, got {self.head!r}"
+            )
         for name in ("samples", "target", "ee_achieved", "ee_target"):
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.ndim != 2:
@@ -507,7 +510,7 @@ class PolicyProbe:
         z = self.dispersion
         if self.head == "bingham" and not (z[0] <= z[1] <= z[2] <= 0):
             raise ValueError(f"{owner}.dispersion (Bingham z) must be ascending and <= 0, got {z}")
-        if self.head == "gaussian" and not (z > 0).all():
+        if self.head in ("gaussian", "tangent") and not (z > 0).all():
             raise ValueError(f"{owner}.dispersion (Gaussian stds) must be > 0, got {z}")
 
     def header(self) -> dict[str, Any]:

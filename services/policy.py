@@ -18,6 +18,7 @@ from bpp.distributions.base import PolicyHead
 from bpp.distributions.gaussian import DiagGaussianHead, TanhGaussianHead
 from bpp.distributions.heads import make_head
 from bpp.distributions.pose import BinghamRotationHead, PoseHead
+from bpp.distributions.tangent import TangentGaussianRotationHead
 from services.config import HeadConfig, RunConfig
 
 __all__ = ["build_head", "build_policy", "ppo_state_independent"]
@@ -51,6 +52,9 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
             rsample_grad=config.rsample_grad,
             mode_first=config.mode_first,
             align_samples=config.align_samples,
+            z_bound=config.z_bound,
+            frame=config.frame,
+            frame_offset=config.frame_offset,
         )
     if "pose" in config.kind:
         options["gripper"] = config.gripper
@@ -61,14 +65,17 @@ def ppo_state_independent(head: PolicyHead) -> list[int]:
     """Indices of Gaussian log-stds in ``head``'s parameter vector.
 
     PPO learns these as state-independent constants (SB3's ``log_std``
-    parameter); a Bingham head's 19 numbers all depend on the state, as in the
-    paper. Pose heads combine their parts' indices at the parts' offsets
-    (rotation, translation, gripper, in parameter order).
+    parameter; the tangent head's are its last three); a Bingham head's 19
+    numbers all depend on the state, as in the paper. Pose heads combine their
+    parts' indices at the parts' offsets (rotation, translation, gripper, in
+    parameter order).
     """
     if isinstance(head, DiagGaussianHead | TanhGaussianHead):
         return list(range(head.action_dim, 2 * head.action_dim))
     if isinstance(head, BinghamRotationHead):
         return []
+    if isinstance(head, TangentGaussianRotationHead):
+        return [3, 4, 5]
     if isinstance(head, PoseHead):
         out: list[int] = []
         offset = 0

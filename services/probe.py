@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from bpp.distributions.gaussian import DiagGaussian, TanhDiagGaussian
 from bpp.distributions.pose import BinghamRotation, PoseDistribution
+from bpp.distributions.tangent import TangentGaussianRotation
 from bpp.rotations import canonicalize
 from envs.factory import WAHBA
 from envs.maniskill.layout import POSE_ACTION_LAYOUT
@@ -166,6 +167,8 @@ def _dispersion(dist: object, slot: slice) -> tuple[str, np.ndarray]:
     rotation = dist.rotation if isinstance(dist, PoseDistribution) else dist
     if isinstance(rotation, BinghamRotation):
         return "bingham", rotation.bingham.z[0].float().numpy()
+    if isinstance(rotation, TangentGaussianRotation):
+        return "tangent", rotation.std[0].float().numpy()
     if isinstance(rotation, TanhDiagGaussian):
         rotation = rotation.base
     if isinstance(rotation, DiagGaussian):

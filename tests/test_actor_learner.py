@@ -266,3 +266,17 @@ def test_damaged_checkpoint_is_refused(tmp_path):
 def test_wahba_env_list_matches_observation_layout():
     group = EnvGroup([WahbaEnv(), WahbaEnv()], seed=0)
     assert group.obs.shape == (2, 100, 6) and group.obs_shape == (100, 6)
+
+
+@pytest.mark.parametrize("kind", ["bpp_rotation", "gpp_tangent", "gpp_rotation_tanh"])
+def test_warm_up_actions_are_the_heads_kind_of_rotation(kind):
+    """Unit quaternions for the heads that act with them (the tangent head's with w >= 0, as
+    its exponential map gives), the action box for a raw 4-vector."""
+    actor = Actor(tiny(kind=kind, num_envs=64), random_steps=4)
+    a = actor.random_actions()
+    norms = np.linalg.norm(a, axis=1)
+    if kind == "gpp_rotation_tanh":
+        assert not np.allclose(norms, 1.0) and (np.abs(a) <= 1).all()
+    else:
+        assert np.allclose(norms, 1.0, atol=1e-6)
+        assert (a[:, 0] >= 0).all() == (kind == "gpp_tangent")

@@ -32,7 +32,8 @@ def test_shipped_config_validates_and_matches_its_name(path):
     config = load_config(path)
     env, algo, head = path.stem.split("_")
     assert config.algo == algo
-    assert config.head.kind.startswith(f"{head}_")
+    prefix = {"bpp": "bpp_", "gpp": "gpp_", "tangent": "gpp_tangent"}[head]
+    assert config.head.kind.startswith(prefix)
     assert ("Wahba" in config.env.name) == (env == "wahba")
 
 
@@ -81,6 +82,36 @@ def test_head_must_fit_the_env():
         load_config(None, ["head.kind=gpp_rotation", "head.mode_first=true"])
     with pytest.raises(ConfigError, match="align_samples"):
         load_config(None, ["head.kind=gpp_rotation", "head.align_samples=false"])
+
+
+def test_tangent_kinds_and_the_new_bingham_options_fit_their_envs_and_kinds():
+    from services.policy import build_head, ppo_state_independent
+
+    config = load_config(None, ["head.kind=gpp_tangent"])
+    head = build_head(config.head, gym.spaces.Box(-1.0, 1.0, (4,)))
+    assert (head.n_params, head.action_dim) == (6, 4)
+    assert ppo_state_independent(head) == [3, 4, 5]
+    assert config.head.unit_quaternion_actions and config.head.rotation_slot == slice(0, 4)
+    pose = load_config(None, ["env.name=PickCube-v1", "head.kind=gpp_tangent_pose_tanh"])
+    assert pose.head.rotation_slot == slice(3, 7)
+    pose_head = build_head(pose.head, gym.spaces.Box(-1.0, 1.0, (8,)))
+    assert ppo_state_independent(pose_head) == [3, 4, 5, 9, 10, 11, 13]
+    with pytest.raises(ConfigError, match=r"head\.kind"):
+        load_config(None, ["head.kind=gpp_tangent_pose"])  # a pose head on Wahba
+    with pytest.raises(ConfigError, match="z_bound, frame apply to Bingham kinds only"):
+        load_config(None, ["head.kind=gpp_tangent", "head.z_bound=restoring", "head.frame=polar"])
+    with pytest.raises(ConfigError, match="frame_offset"):
+        load_config(None, ["head.frame_offset=.inf"])
+    with pytest.raises(ConfigError, match="z_bound"):
+        load_config(None, ["head.z_bound=soft"])
+    bpp = load_config(None, ["head.z_bound=restoring", "head.frame=polar", "head.frame_offset=1"])
+    head = build_head(bpp.head, gym.spaces.Box(-1.0, 1.0, (4,)))
+    assert (head.z_bound, head.frame, head.frame_offset) == ("restoring", "polar", 1.0)
+    bpp_pose = load_config(
+        None, ["env.name=PickCube-v1", "head.kind=bpp_pose_tanh", "head.frame=polar"]
+    )
+    assert build_head(bpp_pose.head, gym.spaces.Box(-1.0, 1.0, (8,))).rotation.frame == "polar"
+    assert not load_config(None, ["head.kind=gpp_rotation"]).head.unit_quaternion_actions
 
 
 def test_mode_first_reaches_the_head():

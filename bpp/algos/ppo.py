@@ -39,6 +39,7 @@ from torch import Tensor, nn
 from bpp.algos.buffers import RolloutBuffer, as_float_tensor, compute_gae, require_keys
 from bpp.algos.optim import subnormals_flushed
 from bpp.distributions.base import ActionDistribution, PolicyHead
+from bpp.distributions.diagnostics import update_drift
 from bpp.networks import MLP, NetworkConfig, make_encoder
 
 
@@ -84,6 +85,13 @@ class PPOConfig(BaseModel):
     ortho_init: bool = Field(True, description="Orthogonal initialisation with SB3's gains.")
     log_std_init: float = Field(
         0.0, description="Initial value of the state-independent parameters (SB3's log_std)."
+    )
+    drift_samples: int = Field(
+        512,
+        ge=0,
+        description="Rollout states (evenly spaced) on which each train() measures how far the "
+        "update moved the policy: exact KL, a Bingham's frame part of it, the mode's turn "
+        "(logged as update_*; no random numbers drawn). 0: not measured.",
     )
     net: NetworkConfig = Field(
         default_factory=_default_ppo_net,
@@ -188,6 +196,21 @@ class PPOPolicy(nn.Module):
         dist = self.head.distribution(params)
         action = dist.sample()
         return action, dist.log_prob(action), value
+
+
+def _drift_summary(drift: Mapping[str, Tensor]) -> dict[str, float]:
+    """The logged numbers of an update's :func:`update_drift` rows."""
+    out: dict[str, float] = {}
+    if "kl" in drift:
+        out["update_kl_mean"] = float(drift["kl"].mean())
+        out["update_kl_max"] = float(drift["kl"].max())
+    if "kl_frame" in drift:
+        out["update_kl_frame_mean"] = float(drift["kl_frame"].mean())
+    if "mode_turn_deg" in drift:
+        turn = drift["mode_turn_deg"].float()
+        out["update_mode_turn_deg_median"] = float(turn.median())
+        out["update_mode_turn_deg_p90"] = float(torch.quantile(turn, 0.9))
+    return out
 
 
 class PPO:
@@ -346,13 +369,19 @@ class PPO:
         """``n_epochs`` passes over the full rollout; then empties it and bumps :attr:`version`.
 
         Returns the :attr:`METRICS` averaged over minibatches (``loss`` is the
-        last minibatch's, as SB3 logs it) plus ``explained_variance``.
+        last minibatch's, as SB3 logs it) plus ``explained_variance``, and with
+        ``drift_samples`` the update's drift on that many of the rollout's states
+        (:func:`~bpp.distributions.diagnostics.update_drift`): ``update_kl_mean``
+        and ``update_kl_max`` (exact KL from the old policy to the new),
+        ``update_kl_frame_mean`` (a Bingham's frame part), ``update_mode_turn_deg_median``
+        and ``update_mode_turn_deg_p90``, where the head has them.
         """
         if not self.rollout.full:
             raise ValueError(
                 f"rollout holds {len(self.rollout)} of {self.rollout.capacity} samples; "
                 "train() needs a full one"
             )
+        probe, before = self._drift_probe()
         with subnormals_flushed():  # see bpp.algos.optim: Adam's moments go subnormal
             rows, stop = self._epochs()
         values, returns = self.rollout.value, self.rollout.ret
@@ -362,12 +391,26 @@ class PPO:
         self.rollout.reset()
         self.version += 1
         out = {"explained_variance": explained, "stopped_early": float(stop)}
+        if probe is not None and before is not None:
+            with torch.no_grad():
+                drift = update_drift(self.head, before, self.policy.distribution(probe))
+            out.update(_drift_summary(drift))
         if rows:
             table = torch.stack(rows)
             means = table.mean(0).tolist()
             out.update(zip(self.METRICS, means, strict=True))
             out["loss"] = float(table[-1, self.METRICS.index("loss")])
         return out
+
+    def _drift_probe(self) -> tuple[Tensor | None, ActionDistribution | None]:
+        """``drift_samples`` evenly spaced rollout observations and the policy there now."""
+        n = min(self.config.drift_samples, len(self.rollout))
+        if n == 0:
+            return None, None
+        index = torch.linspace(0, len(self.rollout) - 1, n, device=self.device).long()
+        obs = self.rollout.obs[index]
+        with torch.no_grad():
+            return obs, self.policy.distribution(obs)
 
     def _epochs(self) -> tuple[list[Tensor], bool]:
         """The epochs of :meth:`train`: per-minibatch metrics, and whether the KL stopped them."""

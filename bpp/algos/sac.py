@@ -46,6 +46,7 @@ from torch import Tensor, nn
 from bpp.algos.buffers import ReplayBuffer
 from bpp.algos.optim import subnormals_flushed
 from bpp.distributions.base import ActionDistribution, PolicyHead, score_corrected_mean
+from bpp.distributions.diagnostics import diagnostic_names, policy_diagnostics
 from bpp.networks import MLP, NetworkConfig, make_encoder
 
 
@@ -55,7 +56,14 @@ class SACConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     learning_rate: float = Field(
-        3e-4, gt=0, description="Adam learning rate (actor, critics, alpha)."
+        3e-4, gt=0, description="Adam learning rate (actor, critics, and alpha unless set)."
+    )
+    alpha_learning_rate: float | None = Field(
+        None,
+        gt=0,
+        description="Adam learning rate of log alpha (ent_coef 'auto'); None: learning_rate, "
+        "as SB3. Adam moves log alpha by about this much per update whatever the entropy "
+        "gap, so it sets how fast alpha can follow: 1e-3 is a factor e in 1000 updates.",
     )
     buffer_size: int = Field(1_000_000, ge=1, description="Replay capacity in transitions.")
     max_buffer_bytes: int = Field(
@@ -88,7 +96,7 @@ class SACConfig(BaseModel):
     ent_coef: str | float = Field(
         "auto",
         description="Entropy temperature: a float > 0 (fixed), 'auto' (learned, initial 1.0) "
-        "or 'auto_<init>' such as 'auto_0.1' (learned, initial <init>).",
+        "or 'auto_<init>' such as 'auto_0.1' (learned, initial alpha <init>).",
     )
     target_entropy: float | None = Field(
         None, description="Entropy target for 'auto'; None takes the head's default."
@@ -256,9 +264,12 @@ class SAC:
         lr = cfg.learning_rate
         self.actor_opt = torch.optim.Adam(self.policy.parameters(), lr=lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        alpha_lr = cfg.alpha_learning_rate if cfg.alpha_learning_rate is not None else lr
         self.alpha_opt = (
-            torch.optim.Adam([self.log_alpha], lr=lr, fused=True) if learn_alpha else None
+            torch.optim.Adam([self.log_alpha], lr=alpha_lr, fused=True) if learn_alpha else None
         )
+        #: Head-specific numbers logged with :attr:`METRICS` (a Bingham's z at the cap).
+        self.diagnostics = diagnostic_names(head)
 
         self.num_timesteps = 0  # transitions added
         self.n_updates = 0  # gradient steps taken
@@ -298,7 +309,7 @@ class SAC:
     def train(self, gradient_steps: int) -> dict[str, float]:
         """Take ``gradient_steps`` steps on replay samples.
 
-        Returns the metrics of :attr:`METRICS`, averaged over the steps.
+        Returns the metrics of :attr:`METRICS` and :attr:`diagnostics`, averaged over the steps.
         """
         if gradient_steps < 1:
             raise ValueError(f"gradient_steps must be >= 1, got {gradient_steps}")
@@ -308,7 +319,7 @@ class SAC:
                 for _ in range(gradient_steps)
             ]
         means = torch.stack(rows).mean(0).tolist()
-        return dict(zip(self.METRICS, means, strict=True))
+        return dict(zip((*self.METRICS, *self.diagnostics), means, strict=True))
 
     @property
     def alpha(self) -> Tensor:
@@ -316,7 +327,7 @@ class SAC:
         return self.log_alpha.detach().exp()
 
     def update(self, batch: Mapping[str, Tensor]) -> Tensor:
-        """One SAC gradient step on ``batch``; returns the :attr:`METRICS` as a ``(6,)`` tensor.
+        """One SAC gradient step on ``batch``; returns :attr:`METRICS` and :attr:`diagnostics`.
 
         ``batch`` holds ``obs (B, *obs_shape)``, ``action (B, a)``, ``reward
         (B,)``, ``next_obs (B, *obs_shape)`` and ``terminated (B,)`` on :attr:`device`.
@@ -370,6 +381,7 @@ class SAC:
                     target.mul_(1.0 - cfg.tau).add_(online, alpha=cfg.tau)
         self.n_updates += 1
 
+        extra = policy_diagnostics(self.head, dist_pi)
         return torch.stack(
             [
                 critic_loss.detach(),
@@ -378,6 +390,7 @@ class SAC:
                 ent_coef_loss.detach(),
                 -log_prob_pi.detach().mean(),
                 q.detach().mean(),
+                *(extra[k] for k in self.diagnostics),
             ]
         )
 

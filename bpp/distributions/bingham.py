@@ -23,10 +23,26 @@ from bpp.distributions import kent
 from bpp.normalizers.base import Normalizer
 from bpp.normalizers.exact import ExactNormalizer, log_normalizer_and_moments
 
-__all__ = ["Bingham", "gram_schmidt", "vector_to_parameters"]
+__all__ = [
+    "FRAMES",
+    "RESTORING_WEIGHT",
+    "Z_BOUNDS",
+    "Bingham",
+    "bingham_kl",
+    "frame_from_vectors",
+    "gram_schmidt",
+    "polar_factor",
+    "vector_to_parameters",
+]
 
 #: Default cap on |z_i| in the paper's 19-vector transform.
 Z_MAX = 500.0
+#: How the cap on |z| is applied (see :func:`vector_to_parameters`).
+Z_BOUNDS = ("clamp", "restoring")
+#: Maps from the 16 frame numbers to the orthogonal M (see :func:`frame_from_vectors`).
+FRAMES = ("gram_schmidt", "polar")
+#: Weight ``w`` of the restoring bound's penalty ``w * excess^2`` (per row, batch mean).
+RESTORING_WEIGHT = 1.0
 
 
 class _UnitQuaternion(constraints.Constraint):
@@ -65,17 +81,143 @@ def gram_schmidt(vectors: Tensor, eps: float = 1e-12) -> Tensor:
     return torch.stack(columns, dim=-1)
 
 
+class _PolarFactor(torch.autograd.Function):
+    """The orthogonal polar factor ``U = W V^T`` of ``X = W S V^T`` with a tie-safe backward.
+
+    Autograd through ``torch.linalg.svd`` divides by ``s_i^2 - s_j^2``, which is
+    infinite where singular values tie (an orthogonal ``X`` ties all four).
+    ``U`` itself only depends on ``1 / (s_i + s_j)``: with ``dX = W^T dX V``,
+    ``W^T dU V = (dX - dX^T) / (s_i + s_j)``, so for an upstream gradient
+    ``G`` the gradient in ``X`` is ``W [(K - K^T) / (s_i + s_j)] V^T`` with
+    ``K = W^T G V``.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        w, s, vh = torch.linalg.svd(x)
+        ctx.save_for_backward(w, s, vh)
+        return w @ vh
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        w, s, vh = ctx.saved_tensors
+        k = w.transpose(-1, -2) @ grad @ vh.transpose(-1, -2)
+        tiny = torch.finfo(s.dtype).tiny
+        inv = 1.0 / (s[..., :, None] + s[..., None, :]).clamp_min(tiny)
+        return w @ ((k - k.transpose(-1, -2)) * inv) @ vh
+
+
+def polar_factor(x: Tensor) -> Tensor:
+    """The orthogonal matrix nearest to ``x`` ``(..., n, n)`` in Frobenius norm: ``W V^T``.
+
+    The solution of the orthogonal Procrustes problem, ``argmin_{U^T U = I} |U - x|_F``,
+    from the SVD ``x = W S V^T``; differentiable wherever at most one singular
+    value is zero, ties included (:class:`_PolarFactor`). Its determinant is
+    the sign of ``det x``; the special-orthogonal solution would negate the
+    last column where that is negative, which a Bingham density does not see
+    (each column enters squared) and which would make the mode's sign jump.
+    """
+    return _PolarFactor.apply(x)
+
+
+def frame_from_vectors(vectors: Tensor, frame: str = "gram_schmidt", offset: float = 0.0) -> Tensor:
+    """The orthogonal ``M`` ``(..., 4, 4)`` from four 4-vectors ``(..., 4, 4)`` (rows).
+
+    The input is ``A = vectors + offset * I``: ``offset = 1`` starts the frame
+    at unit scale whatever the network's output scale (PPO's output layer is
+    initialised with gain 0.01, and both maps below are scale-free, so their
+    sensitivity to the raw output is ``1 / |A|``: 100 times larger at 0.01).
+
+    * ``"gram_schmidt"`` (the paper's map): :func:`gram_schmidt`, row ``k`` of
+      ``A`` becomes column ``k`` of ``M`` after removing its parts along the
+      earlier ones.
+    * ``"polar"``: ``M = polar_factor(A^T)``, the orthogonal matrix nearest to
+      ``A^T``, which treats the four vectors alike.
+
+    Both return ``A^T`` itself when the rows of ``A`` are orthonormal, so
+    they give the same distribution for the same M.
+    """
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+    if not (isinstance(offset, int | float) and math.isfinite(offset)):
+        raise ValueError(f"frame offset must be a finite number, got {offset!r}")
+    if offset != 0.0:
+        vectors = vectors + offset * torch.eye(4, dtype=vectors.dtype, device=vectors.device)
+    if frame == "gram_schmidt":
+        return gram_schmidt(vectors)
+    return polar_factor(vectors.transpose(-1, -2))
+
+
+class _RestoringCap(torch.autograd.Function):
+    """``min(d, 0)`` in value; backward: the gradient unchanged, plus ``2 w relu(d) / rows``.
+
+    ``d`` ``(..., 3)`` is ``log |z| - log z_max`` before the cap. The added term
+    is the gradient of the penalty ``w * mean_rows(sum_j relu(d_j)^2)``, which
+    pulls an output beyond the cap back to it; the penalty is not part of any
+    loss's value.
+    """
+
+    @staticmethod
+    def forward(ctx, d: Tensor, weight: float) -> Tensor:
+        excess = d.clamp(min=0.0)
+        ctx.save_for_backward(excess)
+        ctx.weight = weight
+        return d - excess
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        (excess,) = ctx.saved_tensors
+        rows = max(1, excess.numel() // 3)
+        return grad + (2.0 * ctx.weight / rows) * excess, None
+
+
+def _dispersions(v: Tensor, z_max: float, z_bound: str) -> Tensor:
+    """``z`` ``(..., 3)`` ascending from ``v[..., :3]`` (see :func:`vector_to_parameters`)."""
+    if z_bound == "clamp":
+        # Clamp before exp: an overflowed exp would turn the cap's zero gradient into NaN.
+        e = torch.exp(v[..., :3].clamp(max=math.log(z_max)))
+        c = torch.cumsum(e, dim=-1)  # (e0, e0+e1, e0+e1+e2)
+        return (-c.flip(-1)).clamp(min=-z_max)
+    if z_bound != "restoring":
+        raise ValueError(f"z_bound must be one of {', '.join(Z_BOUNDS)}, got {z_bound!r}")
+    # log(e0), log(e0+e1), log(e0+e1+e2) without overflow, relative to the cap.
+    d = torch.logcumsumexp(v[..., :3], dim=-1) - math.log(z_max)
+    # exp(min(d, 0)) <= 1 exactly, so |z| <= z_max exactly.
+    magnitude = z_max * torch.exp(_RestoringCap.apply(d, RESTORING_WEIGHT))
+    return -magnitude.flip(-1)
+
+
 def vector_to_parameters(
-    v: Tensor, z_max: float = Z_MAX, mode_first: bool = False
+    v: Tensor,
+    z_max: float = Z_MAX,
+    mode_first: bool = False,
+    z_bound: str = "clamp",
+    frame: str = "gram_schmidt",
+    frame_offset: float = 0.0,
 ) -> tuple[Tensor, Tensor]:
     """The paper's 19-vector ``v`` to ``(M (..., 4, 4), z (..., 3))``.
 
     ``z_(i) = -sum_{k<=i} exp(v_k)``, written in ascending order
     ``z = (-(e^v0 + e^v1 + e^v2), -(e^v0 + e^v1), -e^v0)``, each capped at
-    ``-z_max``. ``v[3:19]`` are four 4-vectors put through classical
-    Gram–Schmidt; they become the columns of M in order, so the mode ``m4``
-    is the part of ``v[15:19]`` orthogonal to the first three: a function of
-    all twelve of their numbers, with ``v[15:19]`` choosing only its sign.
+    ``-z_max``. ``z_bound`` says how:
+
+    * ``"clamp"`` (the paper's): ``max(z, -z_max)``, whose gradient is zero
+      beyond the cap. A policy whose dispersions reach it gets no gradient
+      in them from any loss, the entropy term included, until its network
+      drifts back.
+    * ``"restoring"``: the same values, but the gradient passes the cap as
+      if it were not there (in ``log |z|``), and an output beyond the cap is
+      pulled back to it by the gradient of the penalty
+      ``RESTORING_WEIGHT * mean_rows(sum_j relu(log(|z_j| / z_max))^2)`` over
+      the cumulative sums (added in the backward only; no loss's value
+      changes). At the cap a loss still moves ``z``: SAC's entropy term
+      lowers ``|z|`` while the entropy is below its target.
+
+    ``v[3:19]`` are four 4-vectors that :func:`frame_from_vectors` turns into
+    M (``frame``, ``frame_offset``); with the paper's Gram–Schmidt they
+    become the columns of M in order, so the mode ``m4`` is the part of
+    ``v[15:19]`` orthogonal to the first three: a function of all twelve of
+    their numbers, with ``v[15:19]`` choosing only its sign.
 
     ``mode_first=True`` reverses the columns instead: the first vector
     becomes the mode, ``m4 = v[3:7] / |v[3:7]|`` (the map GPP's mode has),
@@ -85,11 +227,8 @@ def vector_to_parameters(
         raise ValueError(f"Bingham.from_vector expects a (..., 19) tensor, got {tuple(v.shape)}")
     if z_max <= 0:
         raise ValueError(f"z_max must be positive, got {z_max}")
-    # Clamp before exp: an overflowed exp would turn the cap's zero gradient into NaN.
-    e = torch.exp(v[..., :3].clamp(max=math.log(z_max)))
-    c = torch.cumsum(e, dim=-1)  # (e0, e0+e1, e0+e1+e2)
-    z = (-c.flip(-1)).clamp(min=-z_max)
-    M = gram_schmidt(v[..., 3:].reshape(*v.shape[:-1], 4, 4))
+    z = _dispersions(v, z_max, z_bound)
+    M = frame_from_vectors(v[..., 3:].reshape(*v.shape[:-1], 4, 4), frame, frame_offset)
     return (M.flip(-1) if mode_first else M), z
 
 
@@ -220,12 +359,15 @@ class Bingham(Distribution):
         validate_args: bool | None = None,
         normalizer: str | Normalizer = "exact",
         mode_first: bool = False,
+        z_bound: str = "clamp",
+        frame: str = "gram_schmidt",
+        frame_offset: float = 0.0,
     ) -> Bingham:
         """Build from the paper's 19-vector (see :func:`vector_to_parameters`)."""
         validate = Distribution._validate_args if validate_args is None else bool(validate_args)
         if validate and not bool(torch.isfinite(v).all()):
             raise ValueError("the 19-vector contains NaN or infinite values")
-        M, z = vector_to_parameters(v, z_max, mode_first)
+        M, z = vector_to_parameters(v, z_max, mode_first, z_bound, frame, frame_offset)
         dist = cls(M, z, validate_args=validate, normalizer=normalizer)
         dist._z_bound = float(z_max)
         return dist
@@ -374,3 +516,27 @@ class Bingham(Distribution):
         )
         new._z_bound = self._z_bound
         return new
+
+
+def bingham_kl(p: Bingham, q: Bingham, frame_only: bool = False) -> Tensor:
+    r"""The exact ``KL(p || q)``, shape the broadcast batch shape.
+
+    .. math::
+
+        KL = \sum_i z^p_i E_p[(m^p_i \cdot x)^2] - \log N(z^p)
+             - \sum_i z^q_i\, {m^q_i}^\top S_p\, m^q_i + \log N(z^q),
+
+    with ``S_p = E_p[x x^T]`` (:attr:`Bingham.moment_matrix`). ``frame_only``
+    gives the part of it that the frame's change alone makes: ``KL(p ||
+    Bingham(M^q, z^p))``, which is zero when ``M^q = M^p`` (up to the columns'
+    signs). Both use the exact normaliser and moments.
+    """
+    exact = ExactNormalizer()
+    p_exact = Bingham(p.M, p.z, validate_args=False, normalizer=exact)
+    z_q = p.z if frame_only else q.z
+    moments = p_exact.second_moments
+    proj = (q.M[..., :, :3] * (p_exact.moment_matrix @ q.M[..., :, :3])).sum(-2)
+    kl = (p.z * moments).sum(-1) - p_exact.log_normalizer - (z_q * proj).sum(-1)
+    if frame_only:
+        return kl + p_exact.log_normalizer
+    return kl + Bingham(q.M, q.z, validate_args=False, normalizer=exact).log_normalizer

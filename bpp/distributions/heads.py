@@ -1,21 +1,25 @@
 """``make_head(kind, ...)``: build any policy head by name, for configs.
 
-=====================  =========  ==========  ===========================================
-kind                   n_params   action_dim  what
-=====================  =========  ==========  ===========================================
-``bpp_rotation``       19         4           Bingham over unit quaternions (BPP)
-``gpp_rotation``       8          4           Gaussian raw 4-vector (GPP, PPO)
-``gpp_rotation_tanh``  8          4           squashed Gaussian raw 4-vector (GPP, SAC)
-``bpp_pose``           27         8           BPP rotation + Gaussian translation, gripper
-``bpp_pose_tanh``      27         8           the same with tanh-squashed Gaussians (SAC)
-``gpp_pose``           16         8           GPP rotation + Gaussian translation, gripper
-``gpp_pose_tanh``      16         8           all parts tanh-squashed (SAC)
-``gaussian``           2 d        d           diagonal Gaussian, optional affine bounds
-``tanh_gaussian``      2 d        d           squashed Gaussian on ``[low, high]`` (SAC)
-=====================  =========  ==========  ===========================================
+=========================  ========  ==========  ================================================
+kind                       n_params  action_dim  what
+=========================  ========  ==========  ================================================
+``bpp_rotation``           19        4           Bingham over unit quaternions (BPP)
+``gpp_rotation``           8         4           Gaussian raw 4-vector (GPP, PPO)
+``gpp_rotation_tanh``      8         4           squashed Gaussian raw 4-vector (GPP, SAC)
+``bpp_pose``               27        8           BPP rotation + Gaussian translation, gripper
+``bpp_pose_tanh``          27        8           the same with tanh-squashed Gaussians (SAC)
+``gpp_pose``               16        8           GPP rotation + Gaussian translation, gripper
+``gpp_pose_tanh``          16        8           all parts tanh-squashed (SAC)
+``gpp_tangent``            6         4           Gaussian rotation vector, exp-mapped (SAC, PPO)
+``gpp_tangent_pose``       14        8           tangent rotation + Gaussian translation, gripper
+``gpp_tangent_pose_tanh``  14        8           the same with tanh-squashed translation (SAC)
+``gaussian``               2 d       d           diagonal Gaussian, optional affine bounds
+``tanh_gaussian``          2 d       d           squashed Gaussian on ``[low, high]`` (SAC)
+=========================  ========  ==========  ================================================
 
-Pose kinds with ``gripper=False`` have 25 (BPP) or 14 (GPP) params and 7-D
-actions; :mod:`bpp.distributions.pose` explains the counts and the layouts.
+Pose kinds with ``gripper=False`` have 25 (BPP), 14 (GPP) or 12 (tangent)
+params and 7-D actions; :mod:`bpp.distributions.pose` explains the counts and
+the layouts, :mod:`bpp.distributions.tangent` the tangent head.
 """
 
 from __future__ import annotations
@@ -31,9 +35,27 @@ from bpp.distributions.gaussian import (
     TanhGaussianHead,
     TanhGPPRotationHead,
 )
-from bpp.distributions.pose import BinghamRotationHead, BPPPoseHead, GPPPoseHead
+from bpp.distributions.pose import (
+    BinghamRotationHead,
+    BPPPoseHead,
+    GPPPoseHead,
+    GPPTangentPoseHead,
+)
+from bpp.distributions.tangent import TangentGaussianRotationHead
 
 __all__ = ["HEAD_KINDS", "make_head"]
+
+#: The Bingham options' defaults (the paper's parameterisation).
+_BINGHAM_DEFAULTS = {
+    "z_max": 500.0,
+    "normalizer": "exact",
+    "rsample_grad": "unbiased",
+    "mode_first": False,
+    "align_samples": True,
+    "z_bound": "clamp",
+    "frame": "gram_schmidt",
+    "frame_offset": 0.0,
+}
 
 #: Every kind :func:`make_head` accepts.
 HEAD_KINDS = (
@@ -44,12 +66,22 @@ HEAD_KINDS = (
     "bpp_pose_tanh",
     "gpp_pose",
     "gpp_pose_tanh",
+    "gpp_tangent",
+    "gpp_tangent_pose",
+    "gpp_tangent_pose_tanh",
     "gaussian",
     "tanh_gaussian",
 )
 
 _BINGHAM_KINDS = ("bpp_rotation", "bpp_pose", "bpp_pose_tanh")
-_POSE_KINDS = ("bpp_pose", "bpp_pose_tanh", "gpp_pose", "gpp_pose_tanh")
+_POSE_KINDS = (
+    "bpp_pose",
+    "bpp_pose_tanh",
+    "gpp_pose",
+    "gpp_pose_tanh",
+    "gpp_tangent_pose",
+    "gpp_tangent_pose_tanh",
+)
 _BOX_KINDS = ("gaussian", "tanh_gaussian")
 
 
@@ -65,6 +97,9 @@ def make_head(
     rsample_grad: str = "unbiased",
     mode_first: bool = False,
     align_samples: bool = True,
+    z_bound: str = "clamp",
+    frame: str = "gram_schmidt",
+    frame_offset: float = 0.0,
 ) -> PolicyHead:
     """Build the policy head called ``kind`` (see the module table).
 
@@ -75,8 +110,8 @@ def make_head(
         low, high: action bounds, only for ``gaussian`` (optional) and
             ``tanh_gaussian`` (required).
         gripper: pose kinds only: include the gripper part.
-        z_max, normalizer, rsample_grad, mode_first, align_samples: Bingham kinds
-            only (see :class:`BinghamRotationHead`).
+        z_max, normalizer, rsample_grad, mode_first, align_samples, z_bound, frame,
+            frame_offset: Bingham kinds only (see :class:`BinghamRotationHead`).
 
     Raises:
         ValueError: an unknown kind (the message lists the allowed ones), an
@@ -91,16 +126,21 @@ def make_head(
         )
     if kind not in _POSE_KINDS and not gripper:
         raise ValueError(f"gripper=False only applies to pose kinds, not {kind!r}")
-    if kind not in _BINGHAM_KINDS and (
-        z_max != 500.0
-        or normalizer != "exact"
-        or rsample_grad != "unbiased"
-        or mode_first
-        or not align_samples
-    ):
+    bingham_options = {
+        "z_max": z_max,
+        "normalizer": normalizer,
+        "rsample_grad": rsample_grad,
+        "mode_first": mode_first,
+        "align_samples": align_samples,
+        "z_bound": z_bound,
+        "frame": frame,
+        "frame_offset": frame_offset,
+    }
+    if kind not in _BINGHAM_KINDS and bingham_options != _BINGHAM_DEFAULTS:
+        changed = [k for k, v in bingham_options.items() if v != _BINGHAM_DEFAULTS[k]]
         raise ValueError(
-            "z_max, normalizer, rsample_grad, mode_first and align_samples only apply to"
-            f" Bingham kinds, not {kind!r}"
+            f"{', '.join(changed)} only apply to Bingham kinds, not {kind!r} (Bingham "
+            f"options: {', '.join(bingham_options)})"
         )
 
     head: PolicyHead
@@ -116,27 +156,20 @@ def make_head(
         return head
 
     if kind == "bpp_rotation":
-        head = BinghamRotationHead(
-            z_max=z_max,
-            normalizer=normalizer,
-            rsample_grad=rsample_grad,
-            mode_first=mode_first,
-            align_samples=align_samples,
-        )
+        head = BinghamRotationHead(**bingham_options)  # type: ignore[arg-type]
     elif kind == "gpp_rotation":
         head = GPPRotationHead()
     elif kind == "gpp_rotation_tanh":
         head = TanhGPPRotationHead()
+    elif kind == "gpp_tangent":
+        head = TangentGaussianRotationHead()
     elif kind in ("bpp_pose", "bpp_pose_tanh"):
-        head = BPPPoseHead(
-            squash=kind == "bpp_pose_tanh",
-            gripper=gripper,
-            z_max=z_max,
-            normalizer=normalizer,
-            rsample_grad=rsample_grad,
-            mode_first=mode_first,
-            align_samples=align_samples,
-        )
+        head = BPPPoseHead(squash=kind == "bpp_pose_tanh", gripper=gripper)
+        # The pose head's own arguments are the paper-era options; its rotation part
+        # (19 parameters whatever the options) is built with all of them.
+        head.rotation = BinghamRotationHead(**bingham_options)  # type: ignore[arg-type]
+    elif kind in ("gpp_tangent_pose", "gpp_tangent_pose_tanh"):
+        head = GPPTangentPoseHead(squash=kind == "gpp_tangent_pose_tanh", gripper=gripper)
     else:
         head = GPPPoseHead(squash=kind == "gpp_pose_tanh", gripper=gripper)
     if action_dim is not None and action_dim != head.action_dim:

@@ -48,13 +48,14 @@ import torch
 from torch import Tensor
 
 from bpp.distributions.base import ActionDistribution, PolicyHead
-from bpp.distributions.bingham import Bingham
+from bpp.distributions.bingham import FRAMES, Z_BOUNDS, Bingham
 from bpp.distributions.gaussian import (
     DiagGaussianHead,
     GPPRotationHead,
     TanhGaussianHead,
     TanhGPPRotationHead,
 )
+from bpp.distributions.tangent import TangentGaussianRotationHead
 
 __all__ = [
     "BINGHAM_PARAMS",
@@ -67,6 +68,7 @@ __all__ = [
     "BinghamRotation",
     "BinghamRotationHead",
     "GPPPoseHead",
+    "GPPTangentPoseHead",
     "PoseDistribution",
     "PoseHead",
     "bingham_target_entropy",
@@ -175,6 +177,11 @@ class BinghamRotationHead(PolicyHead):
             :func:`~bpp.distributions.bingham.vector_to_parameters`.
         align_samples: return samples in the mode's hemisphere (default); see
             :class:`BinghamRotation`.
+        z_bound: ``"clamp"`` (the paper's, zero gradient beyond the cap) or
+            ``"restoring"``; frame: ``"gram_schmidt"`` (the paper's) or
+            ``"polar"``; frame_offset: added to the frame's four vectors as
+            ``offset * I`` (1: unit scale from the start). See
+            :func:`~bpp.distributions.bingham.vector_to_parameters`.
 
     The distributions are built without argument validation (and so without
     host synchronisation): their parameters are valid by construction, and
@@ -193,15 +200,27 @@ class BinghamRotationHead(PolicyHead):
         rsample_grad: RsampleGrad = "unbiased",
         mode_first: bool = False,
         align_samples: bool = True,
+        z_bound: str = "clamp",
+        frame: str = "gram_schmidt",
+        frame_offset: float = 0.0,
     ) -> None:
         if not (isinstance(z_max, int | float) and math.isfinite(z_max) and z_max > 0):
             raise ValueError(f"z_max must be a positive finite number, got {z_max!r}")
         _check_rsample_grad(rsample_grad)
+        if z_bound not in Z_BOUNDS:
+            raise ValueError(f"z_bound must be one of {', '.join(Z_BOUNDS)}, got {z_bound!r}")
+        if frame not in FRAMES:
+            raise ValueError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+        if not (isinstance(frame_offset, int | float) and math.isfinite(frame_offset)):
+            raise ValueError(f"frame_offset must be a finite number, got {frame_offset!r}")
         self.z_max = float(z_max)
         self.normalizer = normalizer
         self.rsample_grad = rsample_grad
         self.mode_first = bool(mode_first)
         self.align_samples = bool(align_samples)
+        self.z_bound = z_bound
+        self.frame = frame
+        self.frame_offset = float(frame_offset)
 
     def distribution(self, params: Tensor) -> BinghamRotation:
         if params.dim() < 1 or params.shape[-1] != BINGHAM_PARAMS:
@@ -215,6 +234,9 @@ class BinghamRotationHead(PolicyHead):
             validate_args=False,
             normalizer=self.normalizer,
             mode_first=self.mode_first,
+            z_bound=self.z_bound,
+            frame=self.frame,
+            frame_offset=self.frame_offset,
         )
         return BinghamRotation(bingham, self.rsample_grad, self.align_samples)
 
@@ -394,6 +416,27 @@ class GPPPoseHead(PoseHead):
     def __init__(self, squash: bool = False, gripper: bool = True) -> None:
         super().__init__(
             TanhGPPRotationHead() if squash else GPPRotationHead(),
+            _gaussian_part(3, squash),
+            _gaussian_part(1, squash) if gripper else None,
+        )
+
+
+class GPPTangentPoseHead(PoseHead):
+    """Tangent-Gaussian pose: rotation vector (6) + Gaussian translation (6) + gripper (2) = 14.
+
+    The rotation part is :class:`~bpp.distributions.tangent.TangentGaussianRotationHead`
+    (already bounded, for SAC and PPO alike); the other parts are GPP's.
+
+    Args:
+        squash: tanh-squash translation and gripper (SAC), as :class:`GPPPoseHead`.
+        gripper: include the gripper part (``False``: 12 params, 7-D actions).
+
+    SAC target entropy: ``tangent_target_entropy() - 3 - 1 ~ -4.21`` with a gripper.
+    """
+
+    def __init__(self, squash: bool = False, gripper: bool = True) -> None:
+        super().__init__(
+            TangentGaussianRotationHead(),
             _gaussian_part(3, squash),
             _gaussian_part(1, squash) if gripper else None,
         )
