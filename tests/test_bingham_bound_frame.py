@@ -64,9 +64,9 @@ def test_the_default_bound_has_an_entropy_gradient_at_the_cap():
     # And it is the gradient just inside the cap: the bound does not change it.
     inside = _entropy_gradient(head, _beyond_the_cap(-1e-9))
     assert torch.allclose(grad, inside, rtol=1e-5, atol=1e-9)
-    # The paper's clamp: no gradient at all.
+    # The paper's clamp: no gradient in the capped dispersion at all.
     clamp = BinghamRotationHead(z_bound="clamp")
-    assert torch.equal(_entropy_gradient(clamp, v), torch.zeros(4, 3, dtype=torch.float64))
+    assert torch.equal(_entropy_gradient(clamp, v)[:, 2], torch.zeros(4, dtype=torch.float64))
 
 
 def test_restoring_bound_has_the_clamps_values_and_pulls_outputs_back_to_the_cap():
