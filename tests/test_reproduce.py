@@ -12,7 +12,14 @@ import torch
 
 from benchmarks.reproduce.__main__ import main
 from benchmarks.reproduce.grid import Cell, make_cells
-from benchmarks.reproduce.report import RunResult, comparisons, verdict
+from benchmarks.reproduce.report import (
+    RunResult,
+    bootstrap_interval,
+    comparisons,
+    paired,
+    paired_comparisons,
+    verdict,
+)
 from benchmarks.reproduce.runner import MARKER, cell_state, run_cells
 from benchmarks.reproduce.spread import angle_deg, policy_spread
 from services.config import load_config
@@ -61,6 +68,34 @@ def test_cells_order_and_commands() -> None:
     assert launch[:5] == ["launch", "--actors", "2", "--router", "tcp/127.0.0.1:7000"]
     with pytest.raises(ValueError, match="needs a router"):
         cells[-1].command(REPO, Path("runs/x"))
+
+
+def test_wahba_defaults_are_issue_23s_comparison_and_pin_each_policys_head() -> None:
+    cells = make_cells("cpu", ["wahba"], ["sac"], None, None)
+    assert len(cells) == 40 and {c.seed for c in cells} == set(range(10))
+    assert [c.policy for c in cells[:4]] == ["gpp", "gpp_tangent", "bpp_exact", "bpp_exact_old"]
+    # A caller's --set cannot turn one policy into another: the policy's settings come last.
+    extra = ["head.z_bound=restoring", "head.frame=polar"]
+    old = cells[3].command(REPO, Path("runs/x"), extra)
+    assert old[:3] == ["train", "--config", "configs/wahba_sac_bpp.yaml"]
+    sets = [old[i + 1] for i, a in enumerate(old) if a == "--set"]
+    config = load_config(REPO / "configs/wahba_sac_bpp.yaml", sets)
+    assert (config.head.z_bound, config.head.frame, config.head.frame_offset) == (
+        "clamp",
+        "gram_schmidt",
+        0.0,
+    )
+    tangent = cells[1].command(REPO, Path("runs/x"))
+    assert tangent[2] == "configs/wahba_sac_tangent.yaml"
+    sets = [tangent[i + 1] for i, a in enumerate(tangent) if a == "--set"]
+    assert load_config(REPO / tangent[2], sets).head.kind == "gpp_tangent"
+    with pytest.raises(ValueError, match="'gpp_tangent' has no reachpose configs"):
+        make_cells("cpu", ["reachpose"], ["sac"], ["gpp_tangent"], [0])
+    assert {c.policy for c in make_cells("cpu", ["pickcube"], ["sac"], None, [0])} == {
+        "gpp",
+        "bpp_exact",
+        "bpp_paper_mlp",
+    }
 
 
 def test_make_cells_rejects_unknown_names() -> None:
@@ -133,13 +168,41 @@ def test_runner_end_to_end_resumes_and_skips(
     assert marker["steps"] == 320 and marker["legs"][1]["command"].endswith("--resume")
 
 
+@pytest.mark.slow
+def test_grid_smoke_runs_the_new_heads(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The policies issue 23 added to the Wahba grid, both algorithms, one tiny run each."""
+    root, out = tmp_path / "runs", tmp_path / "results"
+    args = ["--tasks", "wahba", "--seeds", "0", "--root", str(root), "--out", str(out)]
+    args += ["--algos", "sac,ppo", "--policies", "gpp_tangent,bpp_exact,bpp_exact_old"]
+    for item in [*TINY, "total_steps=128", "eval_every=64", "checkpoint_every=64"]:
+        args += ["--set", item]
+    assert main(args) == 0
+    assert capsys.readouterr().out.count(": fresh: bpp train") == 6
+    table = (out / "cpu.md").read_text()
+    for label in ("GPP-tangent", "BPP-exact", "BPP-exact (old defaults)"):
+        assert f"| wahba | SAC | {label} | 1/1 |" in table
+        assert f"| wahba | PPO | {label} | 1/1 |" in table
+    # PPO logs the update's drift: the exact KL for every head, the frame part for BPP.
+    rows = [r for r in table.splitlines() if r.startswith("| wahba | PPO |")]
+    assert all(r.split("|")[14].strip() != "—" for r in rows), rows
+    old = load_config(root / "cpu" / "wahba-sac-bpp_exact_old-s0" / "config.yaml")
+    assert (old.head.z_bound, old.head.frame, old.head.frame_offset) == (
+        "clamp",
+        "gram_schmidt",
+        0.0,
+    )
+    tangent = load_config(root / "cpu" / "wahba-ppo-gpp_tangent-s0" / "config.yaml")
+    assert tangent.head.kind == "gpp_tangent"
+
+
 def test_report_only_lists_pending_cells(tmp_path: Path) -> None:
     out = tmp_path / "results"
     args = ["--report", "--tasks", "wahba", "--algos", "sac", "--seeds", "0"]
     assert main([*args, "--root", str(tmp_path / "none"), "--out", str(out)]) == 0
     text = (out / "cpu.md").read_text()
-    assert "(PARTIAL)" in text and "Finished runs: 0; planned cells not finished: 3" in text
-    assert "- wahba SAC BPP-paper-MLP: seeds 0" in text
+    assert "(PARTIAL)" in text and "Finished runs: 0; planned cells not finished: 4" in text
+    assert "- wahba SAC GPP-tangent: seeds 0" in text
+    assert "- wahba SAC BPP-exact (old defaults): seeds 0" in text
     assert not list(out.glob("*.png"))
 
 
@@ -156,14 +219,52 @@ def test_verdict_compares_by_std_bands() -> None:
     assert verdict([-2.0, -2.5], [-1.0, -3.0]) == "lower, within noise (bands overlap)"
 
 
-def _result(cell: Cell, final_return: float) -> RunResult:
-    steps = np.array([0.0, 100.0])
+def _result(cell: Cell, final_return: float, curve: list[float] | None = None) -> RunResult:
+    returns = np.array(curve if curve is not None else [-6.0, final_return])
+    steps = 100.0 * np.arange(len(returns))
     evals = {
-        "return_mean": np.array([-6.0, final_return]),
-        "success_rate": np.full(2, np.nan),
-        "angle_error_deg": np.array([120.0, 10.0]),
+        "return_mean": returns,
+        "success_rate": np.full(len(returns), np.nan),
+        "angle_error_deg": np.full(len(returns), 10.0),
     }
     return RunResult(cell, "bpp train", steps, evals, 1.0, 1)
+
+
+def test_bootstrap_interval_contains_the_mean_and_shrinks_with_more_pairs() -> None:
+    mean, low, high = bootstrap_interval([1.0, 2.0, 3.0, 4.0])
+    assert mean == 2.5 and low < mean < high and low >= 1.0 and high <= 4.0
+    assert bootstrap_interval([1.0, 2.0, 3.0, 4.0]) == (mean, low, high)  # a fixed generator
+    wide = bootstrap_interval([0.0, 2.0] * 3)
+    narrow = bootstrap_interval([0.0, 2.0] * 30)
+    assert narrow[2] - narrow[1] < wide[2] - wide[1]
+    assert bootstrap_interval([-1.0, -1.0, -1.0]) == (-1.0, -1.0, -1.0)
+    with pytest.raises(ValueError, match="at least one"):
+        bootstrap_interval([])
+
+
+def test_paired_comparisons_pair_seeds_censor_steps_at_the_budget_and_count_collapses() -> None:
+    bpp = [Cell("cpu", "wahba", "sac", "bpp_exact", s) for s in range(3)]
+    gpp = [Cell("cpu", "wahba", "sac", "gpp", s) for s in range(4)]
+    groups = {
+        # BPP reaches -1 at step 100 on every seed and ends 0.1 higher.
+        bpp[0].group: [_result(c, -0.2, [-6.0, -0.9, -0.2]) for c in bpp],
+        # GPP: seeds 0-2 reach it at step 200, seed 3 (unpaired) never; seed 2 never either.
+        gpp[0].group: [
+            _result(gpp[0], -0.3, [-6.0, -3.0, -0.3]),
+            _result(gpp[1], -0.3, [-6.0, -3.0, -0.3]),
+            _result(gpp[2], -0.3, [-6.0, -3.0, -2.0]),
+            _result(gpp[3], 0.0, [-6.0, 0.0, 0.0]),
+        ],
+    }
+    (p,) = paired(groups)
+    assert (p.a, p.b, p.seeds) == ("bpp_exact", "gpp", (0, 1, 2))
+    assert p.final[0] == pytest.approx((0.1 + 0.1 + 1.8) / 3)
+    # Seed 2's GPP never reached the threshold: it counts as its budget, step 200.
+    assert p.steps == (-100.0, -100.0, -100.0) and p.reached == (3, 2)
+    text = paired_comparisons(groups)
+    assert "| wahba | SAC | BPP-exact − GPP | 3 |" in text
+    assert "reaches the threshold sooner" in text
+    assert _result(gpp[0], 0.0, [-6.0, -0.5, -2.0, -0.4, -1.6]).collapses == 2
 
 
 def test_comparisons_put_the_launch_seed_against_the_single_process_band() -> None:

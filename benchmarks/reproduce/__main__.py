@@ -2,7 +2,7 @@
 
 Examples, from the repository root::
 
-    python -m benchmarks.reproduce --tasks wahba --algos sac          # Wahba SAC, 5 seeds
+    python -m benchmarks.reproduce --tasks wahba --algos sac          # Wahba SAC, 10 seeds
     python -m benchmarks.reproduce --tasks wahba --launch-seeds 0     # + one bpp launch cell
     python -m benchmarks.reproduce --report                           # plots and table only
 """
@@ -38,9 +38,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", choices=list(PRESETS), help="default: cpu")
     p.add_argument("--tasks", type=_names, default=list(TASKS), help="comma-separated")
     p.add_argument("--algos", type=_names, default=list(ALGOS), help="comma-separated")
-    p.add_argument("--policies", type=_names, default=list(POLICIES), help="comma-separated")
     p.add_argument(
-        "--seeds", type=_ints, default=None, help="e.g. 0,1,2 (default: 5 Wahba, 3 ManiSkill)"
+        "--policies",
+        type=_names,
+        default=None,
+        help=f"comma-separated, of {', '.join(POLICIES)} (default: each task's own; Wahba: "
+        "gpp, gpp_tangent, bpp_exact, bpp_exact_old)",
+    )
+    p.add_argument(
+        "--seeds", type=_ints, default=None, help="e.g. 0,1,2 (default: 10 Wahba, 3 ManiSkill)"
     )
     p.add_argument(
         "--launch-seeds",

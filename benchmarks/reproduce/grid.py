@@ -4,8 +4,8 @@ A cell is one training run: a task, an algorithm, a policy, a seed and a mode
 (``train``: ``bpp train``, single process and deterministic; ``launch``:
 ``bpp launch --actors 2``). Its command is a config from ``configs/`` plus
 ``--set`` overrides, in this order: the preset's, the caller's, then the
-cell's identity (run id, seed, output directory, normaliser), so that nothing
-can change which run a directory holds.
+cell's identity (run id, seed, output directory, and the head settings that
+define its policy), so that nothing can change which run a directory holds.
 """
 
 from __future__ import annotations
@@ -18,21 +18,48 @@ from typing import Literal
 __all__ = [
     "ALGOS",
     "POLICIES",
+    "POLICY_CONFIGS",
     "POLICY_LABELS",
     "PRESETS",
     "TASKS",
+    "TASK_POLICIES",
     "Cell",
     "Task",
     "make_cells",
 ]
 
 Algo = Literal["sac", "ppo"]
-Policy = Literal["gpp", "bpp_exact", "bpp_paper_mlp"]
+Policy = Literal["gpp", "gpp_tangent", "bpp_exact", "bpp_exact_old", "bpp_paper_mlp"]
 Mode = Literal["train", "launch"]
 
 ALGOS: tuple[Algo, ...] = ("sac", "ppo")
-POLICIES: tuple[Policy, ...] = ("gpp", "bpp_exact", "bpp_paper_mlp")
-POLICY_LABELS = {"gpp": "GPP", "bpp_exact": "BPP-exact", "bpp_paper_mlp": "BPP-paper-MLP"}
+POLICIES: tuple[Policy, ...] = ("gpp", "gpp_tangent", "bpp_exact", "bpp_exact_old", "bpp_paper_mlp")
+POLICY_LABELS = {
+    "gpp": "GPP",
+    "gpp_tangent": "GPP-tangent",
+    "bpp_exact": "BPP-exact",
+    "bpp_exact_old": "BPP-exact (old defaults)",
+    "bpp_paper_mlp": "BPP-paper-MLP",
+}
+#: Each policy's config (``configs/<task>_<algo>_<name>.yaml``) and the head settings it pins,
+#: set last so that no ``--set`` can change which policy a run directory holds.
+#: ``bpp_exact_old`` is BPP-exact with the Bingham parameterisation the paper (and this
+#: repository before issue 23) had: the clamp on z and Gram-Schmidt of the raw outputs.
+POLICY_CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "gpp": ("gpp", ()),
+    "gpp_tangent": ("tangent", ()),
+    "bpp_exact": ("bpp", ("head.normalizer=exact",)),
+    "bpp_exact_old": (
+        "bpp",
+        (
+            "head.normalizer=exact",
+            "head.z_bound=clamp",
+            "head.frame=gram_schmidt",
+            "head.frame_offset=0.0",
+        ),
+    ),
+    "bpp_paper_mlp": ("bpp", ("head.normalizer=paper_mlp",)),
+}
 #: Actor processes of a ``launch`` cell.
 LAUNCH_ACTORS = 2
 
@@ -56,7 +83,7 @@ class Task:
 TASKS = {
     # A return of -1 is a chordal distance of 1, a rotation error of 41 degrees;
     # a uniform random rotation scores -6, the best fixed one -4.
-    "wahba": Task("wahba", "wahba", 5, "return_mean", -1.0),
+    "wahba": Task("wahba", "wahba", 10, "return_mean", -1.0),
     "reachpose": Task("reachpose", "reachpose", 3, "success_rate", 0.5),
     "pickcube": Task("pickcube", "pickcube", 3, "success_rate", 0.5),
 }
@@ -99,6 +126,17 @@ _MANISKILL_PPO = [
     "checkpoint_every=20480",
     "log_every=2048",
 ]
+
+
+#: The policies each task runs by default (and those it has configs for). Wahba: the
+#: comparison of issue 23 (the quaternion and tangent Gaussians, BPP-exact with the new
+#: and the old Bingham parameterisation); the paper-MLP normaliser by name. ManiSkill:
+#: the shipped GPP and BPP configs.
+TASK_POLICIES: dict[str, tuple[tuple[Policy, ...], tuple[Policy, ...]]] = {
+    "wahba": (("gpp", "gpp_tangent", "bpp_exact", "bpp_exact_old"), POLICIES),
+    "reachpose": (("gpp", "bpp_exact", "bpp_paper_mlp"), ("gpp", "bpp_exact", "bpp_paper_mlp")),
+    "pickcube": (("gpp", "bpp_exact", "bpp_paper_mlp"), ("gpp", "bpp_exact", "bpp_paper_mlp")),
+}
 
 
 def _paper_wahba(algo: Algo) -> list[str]:
@@ -176,7 +214,7 @@ class Cell:
         return (self.preset, self.task, self.algo, self.policy, self.mode)
 
     def config_path(self, repo: Path) -> Path:
-        head = "gpp" if self.policy == "gpp" else "bpp"
+        head = POLICY_CONFIGS[self.policy][0]
         return repo / "configs" / f"{TASKS[self.task].config_stem}_{self.algo}_{head}.yaml"
 
     def overrides(self, output_dir: Path, extra: Sequence[str] = ()) -> list[str]:
@@ -187,8 +225,7 @@ class Cell:
             f"output_dir={output_dir}",
             "progress=false",
         ]
-        if self.policy != "gpp":
-            identity.append(f"head.normalizer={self.policy.removeprefix('bpp_')}")
+        identity += POLICY_CONFIGS[self.policy][1]
         return _merge([*PRESETS[self.preset][self.task][self.algo], *extra, *identity])
 
     def command(
@@ -216,34 +253,43 @@ def make_cells(
     preset: str,
     tasks: Sequence[str],
     algos: Sequence[str],
-    policies: Sequence[str],
+    policies: Sequence[str] | None,
     seeds: Sequence[int] | None,
     launch_seeds: Sequence[int] = (),
 ) -> list[Cell]:
     """The cells in running order: by task, algorithm, seed, then policy.
 
-    ``seeds=None`` takes each task's default count (0..n-1). ``launch_seeds``
-    adds Wahba SAC BPP-exact launch cells after that task's SAC cells.
-    Unknown names raise ``ValueError`` listing the allowed ones.
+    ``policies=None`` takes each task's defaults (:data:`TASK_POLICIES`), ``seeds=None``
+    its default count (0..n-1). ``launch_seeds`` adds Wahba SAC BPP-exact launch cells
+    after that task's SAC cells. Unknown names, and a policy a task has no config for,
+    raise ``ValueError`` listing the allowed ones.
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
     for kind, given, allowed in (
         ("task", tasks, tuple(TASKS)),
         ("algorithm", algos, ALGOS),
-        ("policy", policies, POLICIES),
+        ("policy", policies or (), POLICIES),
     ):
         bad = [x for x in given if x not in allowed]
         if bad:
             raise ValueError(f"unknown {kind} {bad[0]!r}; allowed: {', '.join(allowed)}")
     if launch_seeds and not ("wahba" in tasks and "sac" in algos):
         raise ValueError("launch cells are Wahba SAC BPP-exact: include task wahba and algo sac")
+    for task in tasks:
+        bad = [x for x in policies or () if x not in TASK_POLICIES[task][1]]
+        if bad:
+            raise ValueError(
+                f"policy {bad[0]!r} has no {task} configs; allowed: "
+                + ", ".join(TASK_POLICIES[task][1])
+            )
     cells = []
     for task in tasks:
         task_seeds = list(range(TASKS[task].seeds)) if seeds is None else list(seeds)
+        task_policies = TASK_POLICIES[task][0] if policies is None else policies
         for algo in algos:
             for seed in task_seeds:
-                for policy in policies:
+                for policy in task_policies:
                     cells.append(Cell(preset, task, algo, policy, seed))  # type: ignore[arg-type]
             if task == "wahba" and algo == "sac":
                 for seed in launch_seeds:

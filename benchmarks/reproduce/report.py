@@ -12,9 +12,20 @@ partial. Per group (task, algorithm, policy, mode; averaged over seeds):
 * steps to threshold: the first eval step at or above the task's threshold,
   averaged over the seeds that reach it (with how many did);
 * wall-clock per run (the learner's ``wall_s``, summed over resumed legs);
-* PPO's approximate KL and clip fraction over all training records;
+* PPO's approximate KL and clip fraction over all training records, and
+  where logged the exact KL of each update, its Bingham frame part and the
+  median turn of the mode per update (``ppo.drift_samples``);
+* collapses: evaluations at least :data:`COLLAPSE_DROP` below the best earlier
+  evaluation of the same run;
 * the normaliser's |error in log N| against the exact float64 value, median
   and max over 20000 points uniform on the paper's range ``[-500, 0]^3``.
+
+Paired comparisons (:func:`paired_comparisons`) take the seeds two groups
+share: per seed the difference of the final return and of the steps to
+threshold (a run that never reaches it counts as its budget, the last
+evaluation's step, which favours it), their mean, and a 95 % percentile
+bootstrap interval of the mean over seeds (10,000 resamples of the seeds,
+fixed generator).
 """
 
 from __future__ import annotations
@@ -47,10 +58,25 @@ class RunResult:
     legs: int
     kl: list[float] = field(default_factory=list)
     clip_fraction: list[float] = field(default_factory=list)
+    drift: dict[str, list[float]] = field(default_factory=dict)
 
     @property
     def final(self) -> dict[str, float]:
         return {k: float(v[-1]) for k, v in self.evals.items()}
+
+    @property
+    def collapses(self) -> int:
+        """Evaluations at least :data:`COLLAPSE_DROP` below the best earlier one."""
+        returns = self.evals["return_mean"]
+        best = np.maximum.accumulate(returns)
+        return int(np.sum(returns[1:] < best[:-1] - COLLAPSE_DROP))
+
+
+#: A drop of the eval return, below the run's best earlier evaluation, that counts as a
+#: collapse (a return of -1 is about a 41 degree error, -0.2 about 18 degrees).
+COLLAPSE_DROP = 1.0
+#: The per-update drift numbers PPO logs (``train/<name>``).
+DRIFT_KEYS = ("update_kl_mean", "update_kl_frame_mean", "update_mode_turn_deg_median")
 
 
 _EVAL_KEYS = ("return_mean", "success_rate", "angle_error_deg")
@@ -72,6 +98,7 @@ def load_runs(root: Path, preset: str) -> list[RunResult]:
             continue
         evals: dict[int, dict[str, float]] = {}
         kl, clip = [], []
+        drift: dict[str, list[float]] = defaultdict(list)
         for line in (directory / "metrics.jsonl").read_text().splitlines():
             if not line.strip():
                 continue
@@ -81,6 +108,9 @@ def load_runs(root: Path, preset: str) -> list[RunResult]:
             elif record["kind"] == "train" and "train/approx_kl" in record:
                 kl.append(float(record["train/approx_kl"]))
                 clip.append(float(record["train/clip_fraction"]))
+                for key in DRIFT_KEYS:
+                    if f"train/{key}" in record:
+                        drift[key].append(float(record[f"train/{key}"]))
         steps = np.array(sorted(evals), dtype=float)
         curves = {k: np.array([evals[int(s)][k] for s in steps]) for k in _EVAL_KEYS}
         out.append(
@@ -93,6 +123,7 @@ def load_runs(root: Path, preset: str) -> list[RunResult]:
                 len(marker["legs"]),
                 kl,
                 clip,
+                dict(drift),
             )
         )
     return out
@@ -144,7 +175,13 @@ def _order(cell: Cell) -> tuple:
     )
 
 
-_COLORS = {"gpp": "tab:blue", "bpp_exact": "tab:red", "bpp_paper_mlp": "tab:green"}
+_COLORS = {
+    "gpp": "tab:blue",
+    "gpp_tangent": "tab:purple",
+    "bpp_exact": "tab:red",
+    "bpp_exact_old": "tab:orange",
+    "bpp_paper_mlp": "tab:green",
+}
 
 
 def plot_task(task: str, groups: dict[tuple, list[RunResult]], path: Path, title: str) -> bool:
@@ -222,9 +259,11 @@ def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors:
         counts[cell.group] += 1
     header = (
         "| task | algo | policy | seeds done | final eval return | success rate | "
-        "angle error (deg) | steps to threshold | wall-clock per run (s) | "
-        "log N error median / max | PPO approx KL mean / max | PPO clip fraction mean |\n"
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n"
+        "angle error (deg) | steps to threshold | collapses (runs) | wall-clock per run (s) | "
+        "log N error median / max | PPO approx KL mean / max | PPO clip fraction mean | "
+        "PPO update KL exact / frame part | PPO mode turn per update (deg) |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- "
+        "| --- |\n"
     )
     lines = []
     for group, members in sorted(groups.items(), key=lambda gm: _order(gm[1][0].cell)):
@@ -235,25 +274,51 @@ def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors:
         hits = [s for s in reached if s is not None]
         steps = f"{np.mean(hits):.0f}" if hits else "—"
         steps += f" ({len(hits)}/{len(members)})"
-        err = errors.get(cell.policy)
+        err = errors.get(_NORMALIZER.get(cell.policy, ""))
         err_text = f"{err[0]:.2g} / {err[1]:.3g}" if err else "—"
         kl = [k for r in members for k in r.kl]
         clip = [c for r in members for c in r.clip_fraction]
+        collapses = [r.collapses for r in members]
+        drift = {k: [x for r in members for x in r.drift.get(k, [])] for k in DRIFT_KEYS}
+        exact = drift["update_kl_mean"]
+        frame = drift["update_kl_frame_mean"]
+        turn = drift["update_mode_turn_deg_median"]
+        drift_text = f"{np.mean(exact):.3g}" if exact else "—"
+        drift_text += f" / {np.mean(frame):.3g}" if frame else ""
         lines.append(
             f"| {cell.task} | {cell.algo.upper()} | {cell.label} "
             f"| {len(members)}/{max(counts.get(group, 0), len(members))} "
             f"| {_pm([f['return_mean'] for f in finals])} "
             f"| {_pm([f['success_rate'] for f in finals])} "
             f"| {_pm([f['angle_error_deg'] for f in finals], 1)} "
-            f"| {steps} | {np.mean([r.wall_s for r in members]):.0f} | {err_text} "
+            f"| {steps} | {sum(collapses)} ({sum(c > 0 for c in collapses)}) "
+            f"| {np.mean([r.wall_s for r in members]):.0f} | {err_text} "
             f"| {f'{np.mean(kl):.3g} / {np.max(kl):.3g}' if kl else '—'} "
-            f"| {f'{np.mean(clip):.2f}' if clip else '—'} |"
+            f"| {f'{np.mean(clip):.2f}' if clip else '—'} | {drift_text} "
+            f"| {f'{np.median(turn):.1f}' if turn else '—'} |"
         )
     return header + "\n".join(lines) + "\n"
 
 
+#: The normaliser each policy's log N error is that of.
+_NORMALIZER = {
+    "bpp_exact": "bpp_exact",
+    "bpp_exact_old": "bpp_exact",
+    "bpp_paper_mlp": "bpp_paper_mlp",
+}
+
 #: The comparisons the reproduction is about: (better-claimed, baseline).
-COMPARISONS = (("bpp_exact", "gpp"), ("bpp_paper_mlp", "gpp"), ("bpp_exact", "bpp_paper_mlp"))
+COMPARISONS = (
+    ("bpp_exact", "gpp"),
+    ("bpp_exact", "gpp_tangent"),
+    ("bpp_exact", "bpp_exact_old"),
+    ("gpp_tangent", "gpp"),
+    ("bpp_exact_old", "gpp"),
+    ("bpp_paper_mlp", "gpp"),
+    ("bpp_exact", "bpp_paper_mlp"),
+)
+#: Bootstrap resamples of the seeds for the paired intervals.
+BOOTSTRAP = 10_000
 
 
 def verdict(a: Sequence[float], b: Sequence[float]) -> str:
@@ -309,6 +374,159 @@ def comparisons(groups: dict[tuple, list[RunResult]]) -> str:
     return header + "\n".join(rows) + "\n"
 
 
+def bootstrap_interval(
+    differences: Sequence[float], resamples: int = BOOTSTRAP, seed: int = 0
+) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean of paired ``differences`` and its 95 % percentile
+    bootstrap interval (resampling the pairs with replacement, a fixed generator)."""
+    d = np.asarray(differences, dtype=float)
+    if d.size == 0:
+        raise ValueError("a bootstrap interval needs at least one difference")
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, size=(resamples, d.size))].mean(1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(d.mean()), float(low), float(high)
+
+
+def steps_or_budget(run: RunResult) -> tuple[float, bool]:
+    """Steps to the task's threshold, or the run's budget (last eval step) if never reached."""
+    task = TASKS[run.cell.task]
+    reached = _steps_to(run, task.threshold_metric, task.threshold)
+    return (reached, True) if reached is not None else (float(run.steps[-1]), False)
+
+
+@dataclass(frozen=True)
+class Paired:
+    """One paired comparison of policy ``a`` against ``b`` on their shared seeds."""
+
+    task: str
+    algo: str
+    a: str
+    b: str
+    seeds: tuple[int, ...]
+    final: tuple[float, float, float]
+    steps: tuple[float, float, float]
+    reached: tuple[int, int]
+    kl: tuple[float, float, float] | None
+
+
+def paired(groups: dict[tuple, list[RunResult]]) -> list[Paired]:
+    """:data:`COMPARISONS` per task and algorithm on the seeds both sides finished (2+)."""
+    by_key = {(g[1], g[2], g[3]): m for g, m in groups.items() if g[4] == "train"}
+    out = []
+    for task in TASKS:
+        for algo in ALGOS:
+            for a, b in COMPARISONS:
+                ra = {r.cell.seed: r for r in by_key.get((task, algo, a), [])}
+                rb = {r.cell.seed: r for r in by_key.get((task, algo, b), [])}
+                seeds = tuple(sorted(set(ra) & set(rb)))
+                if len(seeds) < 2:
+                    continue
+                final = [ra[s].final["return_mean"] - rb[s].final["return_mean"] for s in seeds]
+                sa = [steps_or_budget(ra[s]) for s in seeds]
+                sb = [steps_or_budget(rb[s]) for s in seeds]
+                steps = [x[0] - y[0] for x, y in zip(sa, sb, strict=True)]
+                kl = None
+                if all(ra[s].kl and rb[s].kl for s in seeds):
+                    kl = bootstrap_interval([np.mean(ra[s].kl) - np.mean(rb[s].kl) for s in seeds])
+                out.append(
+                    Paired(
+                        task,
+                        algo,
+                        a,
+                        b,
+                        seeds,
+                        bootstrap_interval(final),
+                        bootstrap_interval(steps),
+                        (sum(x[1] for x in sa), sum(y[1] for y in sb)),
+                        kl,
+                    )
+                )
+    return out
+
+
+def _ci(value: tuple[float, float, float], digits: int) -> str:
+    return f"{value[0]:+.{digits}f} [{value[1]:+.{digits}f}, {value[2]:+.{digits}f}]"
+
+
+def _paired_verdict(final: tuple[float, float, float], steps: tuple[float, float, float]) -> str:
+    parts = []
+    if final[1] > 0:
+        parts.append("higher final return")
+    elif final[2] < 0:
+        parts.append("lower final return")
+    if steps[2] < 0:
+        parts.append("reaches the threshold sooner")
+    elif steps[1] > 0:
+        parts.append("reaches the threshold later")
+    return "; ".join(parts) if parts else "no difference the intervals resolve"
+
+
+def paired_comparisons(groups: dict[tuple, list[RunResult]]) -> str:
+    """A markdown table of :func:`paired` (module docstring)."""
+    rows = []
+    for p in paired(groups):
+        kl = _ci(p.kl, 3) if p.kl is not None and p.algo == "ppo" else "—"
+        rows.append(
+            f"| {p.task} | {p.algo.upper()} | {POLICY_LABELS[p.a]} − {POLICY_LABELS[p.b]} "
+            f"| {len(p.seeds)} | {_ci(p.final, 3)} | {_ci(p.steps, 0)} "
+            f"| {p.reached[0]}/{len(p.seeds)} vs {p.reached[1]}/{len(p.seeds)} | {kl} "
+            f"| {_paired_verdict(p.final, p.steps)} |"
+        )
+    if not rows:
+        return "No paired comparison yet: each side needs at least 2 shared finished seeds.\n"
+    header = (
+        "| task | algo | difference (a − b) | paired seeds | final return: mean [95 % CI] "
+        "| steps to threshold: mean [95 % CI] | reached (a vs b) "
+        "| PPO approx KL: mean [95 % CI] | what the intervals say (for a) |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n"
+    )
+    return header + "\n".join(rows) + "\n"
+
+
+def plot_paired(pairs: Sequence[Paired], path: Path, title: str) -> bool:
+    """Paired differences with their 95 % intervals, one row per comparison: final return
+    (left) and steps to threshold (right), a column pair per algorithm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = [p for p in pairs if p.task == "wahba"]
+    if not pairs:
+        return False
+    algos = [a for a in ALGOS if any(p.algo == a for p in pairs)]
+    fig, axes = plt.subplots(
+        len(algos), 2, figsize=(11, 0.55 * max(len(pairs), 4) + 1.5), squeeze=False
+    )
+    for i, algo in enumerate(algos):
+        mine = [p for p in pairs if p.algo == algo]
+        labels = [f"{POLICY_LABELS[p.a]} − {POLICY_LABELS[p.b]}" for p in mine]
+        for j, (name, get) in enumerate(
+            (("final eval return", lambda p: p.final), ("steps to threshold", lambda p: p.steps))
+        ):
+            ax = axes[i][j]
+            for k, p in enumerate(mine):
+                m, lo, hi = get(p)
+                # Higher returns and fewer steps favour a.
+                better, worse = (lo > 0, hi < 0) if j == 0 else (hi < 0, lo > 0)
+                color = "tab:green" if better else "tab:red" if worse else "tab:gray"
+                ax.errorbar(m, k, xerr=[[m - lo], [hi - m]], fmt="o", color=color, capsize=3)
+            ax.axvline(0, color="k", lw=0.8)
+            ax.set_yticks(range(len(mine)))
+            ax.set_yticklabels(labels if j == 0 else [""] * len(mine), fontsize=8)
+            ax.invert_yaxis()
+            ax.set_xlabel(f"{name}: paired difference, mean and 95 % CI")
+            ax.set_title(f"wahba / {algo.upper()} ({len(mine[0].seeds)} paired seeds)", fontsize=9)
+            ax.grid(alpha=0.3, axis="x")
+    fig.suptitle(title + " (green: a better, red: a worse, gray: unresolved)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, repo: Path) -> Path:
     """Write ``out/<preset>.md`` and ``out/<preset>_<task>.png``; returns the markdown path."""
     runs = load_runs(root, preset)
@@ -336,13 +554,26 @@ def write_report(root: Path, preset: str, planned: Sequence[Cell], out: Path, re
         "against the exact float64 value over 20000 points uniform on [-500, 0]^3 "
         "(float32 input).\n",
         table(groups, planned, errors),
-        "## Comparisons\n",
+        f"Collapses: evaluations at least {COLLAPSE_DROP:g} below the run's best earlier one, "
+        "summed over seeds (in brackets: how many runs had one). PPO update KL: the exact KL "
+        "from the policy before each update to the one after, on 512 rollout states, and for "
+        "a Bingham the part of it the frame's turn alone makes; mode turn: the median over "
+        "updates of the median angle the mode turned.\n",
+        "## Paired comparisons\n",
+        "Per shared seed, a − b; mean over seeds and a 95 % percentile bootstrap interval "
+        f"({BOOTSTRAP} resamples of the seeds). Steps to threshold: a run that never reaches "
+        "it counts as its budget. Positive final-return and negative steps differences "
+        "favour a.\n",
+        paired_comparisons(groups),
+        "## Comparisons by ±1 std bands\n",
         "Final eval returns, mean ± std over seeds: *better* where the ±1 std bands do not "
         "overlap.\n",
         comparisons(groups),
     ]
     for t in plots:
         text.append(f"![{t}]({preset}_{t}.png)\n")
+    if plot_paired(paired(groups), out / f"{preset}_wahba_paired.png", title):
+        text.append(f"![wahba paired differences]({preset}_wahba_paired.png)\n")
     if pending:
         text.append("## Pending cells\n")
         text.append("Planned, not finished (a run directory may hold a run in progress):\n")
