@@ -46,6 +46,7 @@ __all__ = [
     "describe_env_overrides",
     "env_overrides",
     "load_config",
+    "with_legacy_head",
 ]
 
 #: Prefix and nesting delimiter of config environment variables.
@@ -88,6 +89,31 @@ _BINGHAM_OPTIONS = {
     "frame_offset": 0.0,
 }
 _BOX_KINDS = ("gaussian", "tanh_gaussian")
+
+
+#: Bingham options that arrived after runs were checkpointed, with what a run saved without
+#: them did (the default of each may differ: align_samples is true, z_bound 'restoring').
+LEGACY_BINGHAM_OPTIONS = {
+    "align_samples": False,
+    "z_bound": "clamp",
+    "frame": "gram_schmidt",
+    "frame_offset": 0.0,
+}
+
+
+def with_legacy_head(saved: Mapping[str, Any]) -> dict[str, Any]:
+    """A config mapping from a checkpoint, with each Bingham option it lacks set to what the
+    run did before the option existed (:data:`LEGACY_BINGHAM_OPTIONS`).
+
+    So an old run keeps its meaning when it is read back (a resume then sees a change from
+    the new defaults, and refuses it; a policy rebuilt from it is the one that was trained).
+    Other kinds, and options the mapping holds, are left as they are.
+    """
+    out = dict(saved)
+    head = out.get("head")
+    if isinstance(head, Mapping) and str(head.get("kind", "bpp_rotation")).startswith("bpp_"):
+        out["head"] = {**LEGACY_BINGHAM_OPTIONS, **head}
+    return out
 
 
 class ConfigError(ValueError):

@@ -89,7 +89,7 @@ class Learner:
                 head,
                 config.ppo,
                 n_envs=n_envs,
-                state_independent=ppo_state_independent(head),
+                state_independent=ppo_state_independent(head, config.ppo.state_independent_z),
                 seed=config.seed,
                 device=self.device,
             )

@@ -71,7 +71,7 @@ from envs.factory import WAHBA
 from envs.spaces import spaces_from_config
 from services.actor import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from services.config import ConfigError, RunConfig
+from services.config import ConfigError, RunConfig, with_legacy_head
 from services.learner import Learner
 from services.messages import EpisodeReport, MetricsReport, TransitionBatch
 from services.probe import EvalTrace, Prober
@@ -240,14 +240,11 @@ def _with_defaults(saved: Mapping[str, Any]) -> dict[str, Any]:
     (then the comparison names what differs).
 
     A field that arrived with a behaviour other than the old one as its default takes the old
-    behaviour instead: a Bingham run from before ``head.align_samples`` drew either sign, so
-    resuming it under the new default is a change the comparison must report.
+    behaviour instead (:func:`~services.config.with_legacy_head`): a Bingham run from before
+    ``head.align_samples`` drew either sign, one from before ``head.z_bound`` clamped z, so
+    resuming it under the new defaults is a change the comparison must report.
     """
-    saved = dict(saved)
-    head = saved.get("head")
-    bingham = isinstance(head, Mapping) and str(head.get("kind", "bpp_rotation")).startswith("bpp_")
-    if bingham and "align_samples" not in head:
-        saved["head"] = {**head, "align_samples": False}
+    saved = with_legacy_head(saved)
     try:
         return RunConfig.model_validate(saved).model_dump(mode="json")
     except ValueError:

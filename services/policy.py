@@ -61,19 +61,20 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
     return make_head(config.kind, action_dim=dim, **options)
 
 
-def ppo_state_independent(head: PolicyHead) -> list[int]:
-    """Indices of Gaussian log-stds in ``head``'s parameter vector.
+def ppo_state_independent(head: PolicyHead, bingham_z: bool = False) -> list[int]:
+    """Indices of the parameters PPO learns as state-independent constants in ``head``'s vector.
 
-    PPO learns these as state-independent constants (SB3's ``log_std``
-    parameter; the tangent head's are its last three); a Bingham head's 19
-    numbers all depend on the state, as in the paper. Pose heads combine their
-    parts' indices at the parts' offsets (rotation, translation, gripper, in
-    parameter order).
+    These are the Gaussian log-stds (SB3's ``log_std`` parameter; the tangent
+    head's are its last three). A Bingham head's 19 numbers all depend on the
+    state, as in the paper, unless ``bingham_z`` (``ppo.state_independent_z``):
+    then the three that give z (``v[0:3]``) are constants too, the Bingham's
+    analogue of SB3's log-std. Pose heads combine their parts' indices at the
+    parts' offsets (rotation, translation, gripper, in parameter order).
     """
     if isinstance(head, DiagGaussianHead | TanhGaussianHead):
         return list(range(head.action_dim, 2 * head.action_dim))
     if isinstance(head, BinghamRotationHead):
-        return []
+        return [0, 1, 2] if bingham_z else []
     if isinstance(head, TangentGaussianRotationHead):
         return [3, 4, 5]
     if isinstance(head, PoseHead):
@@ -83,7 +84,7 @@ def ppo_state_independent(head: PolicyHead) -> list[int]:
         if head.gripper is not None:
             parts.append(head.gripper)
         for part in parts:
-            out += [offset + i for i in ppo_state_independent(part)]
+            out += [offset + i for i in ppo_state_independent(part, bingham_z)]
             offset += part.n_params
         return out
     raise ValueError(f"no PPO parameter layout known for head {type(head).__name__}")
@@ -99,5 +100,10 @@ def build_policy(config: RunConfig, obs_shape: Sequence[int], head: PolicyHead) 
         return SACPolicy(obs_shape, head, config.sac.net)
     ppo = config.ppo
     return PPOPolicy(
-        obs_shape, head, ppo.net, ppo_state_independent(head), ppo.ortho_init, ppo.log_std_init
+        obs_shape,
+        head,
+        ppo.net,
+        ppo_state_independent(head, ppo.state_independent_z),
+        ppo.ortho_init,
+        ppo.log_std_init,
     )

@@ -10,13 +10,15 @@ import torch
 from services.cli import main
 from services.config import (
     ConfigError,
+    HeadConfig,
     RunConfig,
     apply_overrides,
     describe_env_overrides,
     load_config,
 )
 
-CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.yaml"))
+REPO = Path(__file__).parent.parent
+CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 
 
 def test_configs_exist_for_every_env_algo_and_head():
@@ -112,6 +114,22 @@ def test_tangent_kinds_and_the_new_bingham_options_fit_their_envs_and_kinds():
     )
     assert build_head(bpp_pose.head, gym.spaces.Box(-1.0, 1.0, (8,))).rotation.frame == "polar"
     assert not load_config(None, ["head.kind=gpp_rotation"]).head.unit_quaternion_actions
+
+
+def test_state_independent_z_makes_the_bingham_dispersions_ppo_constants():
+    from services.policy import build_head, build_policy, ppo_state_independent
+
+    config = load_config(REPO / "configs/wahba_ppo_bpp.yaml", ["ppo.state_independent_z=true"])
+    box = gym.spaces.Box(-1.0, 1.0, (4,))
+    head = build_head(config.head, box)
+    assert ppo_state_independent(head, True) == [0, 1, 2] and ppo_state_independent(head) == []
+    pose = build_head(HeadConfig(kind="bpp_pose"), gym.spaces.Box(-1.0, 1.0, (8,)))
+    assert ppo_state_independent(pose, True) == [0, 1, 2, 22, 23, 24, 26]
+    torch.manual_seed(0)
+    policy = build_policy(config, (32, 6), head)
+    z = policy.distribution(torch.randn(5, 32, 6)).bingham.z
+    assert torch.allclose(z, torch.tensor([-3.0, -2.0, -1.0]).expand(5, 3))
+    assert policy.pi[-1].out_features == 16
 
 
 def test_mode_first_reaches_the_head():

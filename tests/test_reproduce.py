@@ -184,7 +184,9 @@ def test_grid_smoke_runs_the_new_heads(tmp_path: Path, capsys: pytest.CaptureFix
         assert f"| wahba | PPO | {label} | 1/1 |" in table
     # PPO logs the update's drift: the exact KL for every head, the frame part for BPP.
     rows = [r for r in table.splitlines() if r.startswith("| wahba | PPO |")]
-    assert all(r.split("|")[14].strip() != "—" for r in rows), rows
+    assert all(r.split("|")[15].strip() != "—" for r in rows), rows
+    # The runner records each run's CPU seconds.
+    assert all(float(r.split("|")[11]) > 0 for r in rows), rows
     old = load_config(root / "cpu" / "wahba-sac-bpp_exact_old-s0" / "config.yaml")
     assert (old.head.z_bound, old.head.frame, old.head.frame_offset) == (
         "clamp",
@@ -286,3 +288,21 @@ def test_angle_deg_treats_q_and_minus_q_as_one_rotation() -> None:
     assert float(angle_deg(quarter_x, identity)) == pytest.approx(90.0, abs=1e-3)
     assert float(angle_deg(-quarter_x, identity)) == pytest.approx(90.0, abs=1e-3)
     assert float(angle_deg(-2.0 * identity, identity)) == pytest.approx(0.0, abs=0.1)
+
+
+def test_tuning_table_reads_each_variant_from_its_command(tmp_path: Path) -> None:
+    from benchmarks.reproduce.tuning import tuning_table, variant
+
+    cell = Cell("cpu", "wahba", "ppo", "gpp", 100)
+    run = _result(cell, -0.25)
+    cells = make_cells("cpu", ["wahba"], ["ppo"], ["gpp"], [0])
+    preset = " ".join(f"--set {s}" for s in cells[0].overrides(Path("x"))[:5])
+    run.command = (
+        f"bpp train --config configs/wahba_ppo_gpp.yaml {preset} --set total_steps=50000 "
+        "--set ppo.log_std_init=-0.5 --set run_id=wahba-ppo-gpp-s100 --set seed=100"
+    )
+    assert variant(run) == "total_steps=50000 ppo.log_std_init=-0.5"
+    run.command = f"bpp train --config configs/wahba_ppo_gpp.yaml {preset} --set seed=1"
+    assert variant(run) == "(the shipped config)"
+    # A root with no finished run gives the header alone.
+    assert tuning_table([tmp_path / "none"]).count("\n") == 2

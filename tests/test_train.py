@@ -156,6 +156,31 @@ def test_resume_of_a_bingham_run_from_before_align_samples_keeps_its_random_sign
     assert train(RunConfig.model_validate(old), resume=True)["steps"] == 64
 
 
+def test_resume_of_a_bingham_run_from_before_z_bound_and_frame_keeps_its_parameterisation(
+    tmp_path,
+):
+    """A checkpoint without ``head.z_bound``, ``head.frame`` and ``head.frame_offset`` clamped z
+    and took Gram-Schmidt of the raw outputs: resuming it under the new defaults is refused
+    (the message names the head), resuming with the old values goes on; a new field of SAC
+    whose default keeps the old behaviour (``sac.alpha_learning_rate``) is not a change."""
+    torch.set_num_threads(1)
+    old = tiny(tmp_path, "sac", total_steps=32).model_dump()
+    old["head"].update(z_bound="clamp", frame="gram_schmidt", frame_offset=0.0)
+    train(RunConfig.model_validate(old))
+    (document,) = (tmp_path / "run" / "checkpoints").glob("step_*/state.json")
+    saved = json.loads(document.read_text())
+    for key in ("z_bound", "frame", "frame_offset"):
+        del saved["metadata"]["config"]["head"][key]
+    del saved["metadata"]["config"]["sac"]["alpha_learning_rate"]
+    document.write_text(json.dumps(saved))
+    new = tiny(tmp_path, "sac", total_steps=64)
+    assert (new.head.z_bound, new.head.frame, new.head.frame_offset) != ("clamp", "gram_schmidt", 0)
+    with pytest.raises(ConfigError, match="differs from the checkpointed run in head"):
+        train(new, resume=True)
+    old["total_steps"] = 64
+    assert train(RunConfig.model_validate(old), resume=True)["steps"] == 64
+
+
 def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
     torch.set_num_threads(1)
     config = tmp_path / "c.yaml"

@@ -11,7 +11,9 @@ partial. Per group (task, algorithm, policy, mode; averaged over seeds):
   seeds (population std, ``ddof=0``; a single seed shows no spread);
 * steps to threshold: the first eval step at or above the task's threshold,
   averaged over the seeds that reach it (with how many did);
-* wall-clock per run (the learner's ``wall_s``, summed over resumed legs);
+* wall-clock per run (the learner's ``wall_s``, summed over resumed legs) and
+  the CPU seconds of its ``bpp`` processes (every leg's, where the runner
+  recorded them), which, unlike wall-clock, do not grow with the machine's load;
 * PPO's approximate KL and clip fraction over all training records, and
   where logged the exact KL of each update, its Bingham frame part and the
   median turn of the mode per update (``ppo.drift_samples``);
@@ -59,6 +61,7 @@ class RunResult:
     kl: list[float] = field(default_factory=list)
     clip_fraction: list[float] = field(default_factory=list)
     drift: dict[str, list[float]] = field(default_factory=dict)
+    cpu_s: float | None = None
 
     @property
     def final(self) -> dict[str, float]:
@@ -124,9 +127,18 @@ def load_runs(root: Path, preset: str) -> list[RunResult]:
                 kl,
                 clip,
                 dict(drift),
+                _cpu_seconds(marker),
             )
         )
     return out
+
+
+def _cpu_seconds(marker: dict[str, Any]) -> float | None:
+    """The CPU seconds of every leg, or None if a leg was run without recording them."""
+    legs = marker["legs"]
+    if not legs or any("cpu_s" not in leg for leg in legs):
+        return None
+    return float(sum(leg["cpu_s"] for leg in legs))
 
 
 def normalizer_errors(n: int = 20_000, seed: int = 0) -> dict[str, tuple[float, float]]:
@@ -260,10 +272,11 @@ def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors:
     header = (
         "| task | algo | policy | seeds done | final eval return | success rate | "
         "angle error (deg) | steps to threshold | collapses (runs) | wall-clock per run (s) | "
+        "CPU per run (s) | "
         "log N error median / max | PPO approx KL mean / max | PPO clip fraction mean | "
         "PPO update KL exact / frame part | PPO mode turn per update (deg) |\n"
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- "
-        "| --- |\n"
+        "| --- | --- |\n"
     )
     lines = []
     for group, members in sorted(groups.items(), key=lambda gm: _order(gm[1][0].cell)):
@@ -283,6 +296,8 @@ def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors:
         exact = drift["update_kl_mean"]
         frame = drift["update_kl_frame_mean"]
         turn = drift["update_mode_turn_deg_median"]
+        cpu = [r.cpu_s for r in members if r.cpu_s is not None]
+        cpu_text = f"{np.mean(cpu):.0f}" if cpu else "—"
         drift_text = f"{np.mean(exact):.3g}" if exact else "—"
         drift_text += f" / {np.mean(frame):.3g}" if frame else ""
         lines.append(
@@ -292,7 +307,7 @@ def table(groups: dict[tuple, list[RunResult]], planned: Sequence[Cell], errors:
             f"| {_pm([f['success_rate'] for f in finals])} "
             f"| {_pm([f['angle_error_deg'] for f in finals], 1)} "
             f"| {steps} | {sum(collapses)} ({sum(c > 0 for c in collapses)}) "
-            f"| {np.mean([r.wall_s for r in members]):.0f} | {err_text} "
+            f"| {np.mean([r.wall_s for r in members]):.0f} | {cpu_text} | {err_text} "
             f"| {f'{np.mean(kl):.3g} / {np.max(kl):.3g}' if kl else '—'} "
             f"| {f'{np.mean(clip):.2f}' if clip else '—'} | {drift_text} "
             f"| {f'{np.median(turn):.1f}' if turn else '—'} |"

@@ -2,7 +2,7 @@
 
 Each cell's run directory is ``root / preset / run_id`` (the learner's
 ``output_dir / run_id``) and holds, besides the run itself, ``reproduce.json``:
-the cell, its command, and one record per leg (exit status, wall seconds).
+the cell, its command, and one record per leg (exit status, wall and CPU seconds).
 Before a leg the runner decides from the directory alone:
 
 * ``done``: ``reproduce.json`` says the run finished at the cell's
@@ -141,16 +141,17 @@ def run_cell(
     with open(logs / f"{cell.run_id}.log", "a") as out:
         out.write(f"\n=== {_utc()} {state}: {leg['command']}\n")
         out.flush()
-        rc = subprocess.run(
+        child = subprocess.Popen(
             [python, "-m", "services.cli", *args],
             cwd=repo,
             stdout=out,
             stderr=subprocess.STDOUT,
             env=_child_env(repo),
-            check=False,
-        ).returncode
+        )
+        rc, cpu_s = _wait_with_cpu(child)
     leg["rc"] = rc
     leg["wall_s"] = time.monotonic() - start
+    leg["cpu_s"] = cpu_s
     record = final_eval(directory)
     # A launch stopped early exits 0 too: finished means the whole budget was trained.
     if rc == 0 and record is not None and int(record["step"]) >= config.total_steps:
@@ -165,6 +166,19 @@ def run_cell(
         )
     log(f"[reproduce] {cell.run_id}: finished in {leg['wall_s']:.0f} s")
     return state
+
+
+def _wait_with_cpu(child: subprocess.Popen) -> tuple[int, float]:
+    """Wait for ``child``; its exit status and the CPU seconds (user + system) it and the
+    processes it waited for used, which, unlike wall-clock, do not grow with the load."""
+    try:
+        _, status, usage = os.wait4(child.pid, 0)
+    except BaseException:
+        child.kill()
+        child.wait()
+        raise
+    child.returncode = os.waitstatus_to_exitcode(status)
+    return child.returncode, usage.ru_utime + usage.ru_stime
 
 
 def relative_to_repo(path: Path, repo: Path) -> Path:

@@ -30,7 +30,7 @@ from bpp.rotations import geodesic_angle, quat_normalize
 from envs.factory import make_from_config
 from services.actor import sent_obs_shape, wahba_points
 from services.checkpoint import load_checkpoint
-from services.config import RunConfig
+from services.config import RunConfig, with_legacy_head
 from services.policy import build_head, build_policy
 
 __all__ = ["Spread", "angle_deg", "policy_spread"]
@@ -65,7 +65,7 @@ def policy_spread(
     ValueError if the run is not a Wahba run or has no checkpoint.
     """
     state, meta = load_checkpoint(run_dir)
-    config = RunConfig.model_validate(meta["config"])
+    config = RunConfig.model_validate(with_legacy_head(meta["config"]))
     if config.env.name != "bpp/Wahba-v0":
         raise ValueError(f"{run_dir} is a {config.env.name} run; the spread is for Wahba runs")
     env = make_from_config(config.env.model_copy(update={"num_envs": problems, "seed": seed}))

@@ -86,6 +86,12 @@ class PPOConfig(BaseModel):
     log_std_init: float = Field(
         0.0, description="Initial value of the state-independent parameters (SB3's log_std)."
     )
+    state_independent_z: bool = Field(
+        False,
+        description="Bingham heads: learn the three numbers that give z as state-independent "
+        "constants (initial value log_std_init; 0 gives z = (-3, -2, -1)), as SB3 learns a "
+        "Gaussian's log-std, instead of outputs of the policy network (the paper's).",
+    )
     drift_samples: int = Field(
         512,
         ge=0,
