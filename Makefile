@@ -97,6 +97,7 @@ bench: setup
 	$(PY) benchmarks/normalizer.py
 	$(PY) benchmarks/sampler.py
 	$(PY) benchmarks/envs.py
+	$(PY) benchmarks/action_cost.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

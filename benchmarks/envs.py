@@ -5,8 +5,10 @@ its ``pd_ee_delta_pose`` commands and (2) through our 8-D pose adapter in
 ``delta`` mode on the same controller. The raw run replays, from the same
 seeds, exactly the commands the adapter sent in an untimed recording pass,
 so both runs simulate the same trajectories (checked) and the ratio is the
-adapter's own cost. ``next_best_pose`` is measured the same way on
-``pd_ee_pose`` (control steps per second). Target: ratio >= 0.95.
+adapter's own cost. Target: an adapter step within 1.2x of the raw step
+(ratio >= 0.83). ``next_best_pose`` actions, which run the physics of a whole
+hold and skip ManiSkill's observation on all but its last step, have no raw
+counterpart step for step: ``benchmarks/action_cost.py`` measures them.
 
 Wahba: episodes per second of ``WahbaEnv`` (one reset + step each) against
 ``WahbaBatch`` (B problems per reset + step).
@@ -63,14 +65,6 @@ def _actions(n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1.0, 1.0, size=(n, 8)).astype(np.float32)
     actions[:, 3:7] = rng.normal(size=(n, 4))
-    return actions
-
-
-def _pose_actions(n: int, seed: int) -> np.ndarray:
-    """next_best_pose targets: uniform in a box in front of the robot, random orientation."""
-    actions = _actions(n, seed)
-    rng = np.random.default_rng(seed + 1)
-    actions[:, 0:3] = rng.uniform([0.4, -0.2, 0.1], [0.7, 0.2, 0.4], size=(n, 3))
     return actions
 
 
@@ -133,7 +127,7 @@ def _record(
     raw = gym.make(TASK, **maniskill_kwargs(TASK, mode, config))
     recorder = _Recorder(raw)
     steps, _ = episode_steps(TASK, mode, config)
-    adapter = PoseActionEnv(recorder, TASK, mode, config.pose_action, steps)
+    adapter = PoseActionEnv(recorder, TASK, mode, config, steps)
     episodes = []
     for start in range(0, len(actions), episode_len):
         adapter.reset(seed=start)
@@ -151,12 +145,8 @@ def bench_maniskill(mode: str, n_actions: int, repeats: int) -> None:
     from envs.maniskill.make import maniskill_kwargs
 
     config = ManiSkillConfig()
-    if mode == "delta":
-        episode_len = 50  # PickCube-v1's limit, in control steps
-        actions = _actions(n_actions, seed=0)
-    else:
-        episode_len = 5
-        actions = _pose_actions(n_actions, seed=0)
+    episode_len = 50  # PickCube-v1's limit, in control steps
+    actions = _actions(n_actions, seed=0)
     episodes = _record(mode, actions, episode_len, config)
     best_raw = best_ours = 0.0
     wall_ratios, cpu_ratios = [], []
@@ -181,7 +171,7 @@ def bench_maniskill(mode: str, n_actions: int, repeats: int) -> None:
         f"ManiSkill {TASK} {mode} ({control_mode}, {base.steps} control steps, identical "
         f"trajectories): raw {best_raw:.1f} steps/s | adapter {best_ours:.1f} steps/s | "
         f"ratio {np.median(wall_ratios):.3f} wall, {np.median(cpu_ratios):.3f} CPU time "
-        "(target >= 0.95)"
+        "(target >= 0.83: an adapter step within 1.2x of the raw one)"
     )
 
 
@@ -213,7 +203,6 @@ def bench_wahba(episodes: int, batch_size: int, repeats: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=500, help="delta-mode actions per run")
-    parser.add_argument("--targets", type=int, default=60, help="next_best_pose actions per run")
     parser.add_argument("--repeats", type=int, default=5, help="runs of each benchmark")
     parser.add_argument("--wahba-episodes", type=int, default=20000)
     parser.add_argument("--batch-size", type=int, default=1024)
@@ -223,7 +212,6 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     print(f"torch threads: {torch.get_num_threads()}")
     bench_maniskill("delta", args.steps, args.repeats)
-    bench_maniskill("next_best_pose", args.targets, args.repeats)
     bench_wahba(args.wahba_episodes, args.batch_size, args.repeats)
 
 

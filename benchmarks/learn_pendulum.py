@@ -12,7 +12,8 @@ Matching SB3's maths:
 - SAC: SB3 keeps actions in ``[-1, 1]`` and rescales them for the env; our
   ``TanhGaussianHead(1, -2, 2)`` acts in env units, so its log-density is
   lower by ``log 2`` per dimension. SB3's target entropy ``-1`` therefore
-  becomes ``-1 + log 2`` here, the same constraint on the same policy.
+  becomes ``-1 + log 2`` here, the same constraint on the same policy, which
+  is the head's default target.
   For the first ``learning_starts`` steps both act uniformly at random.
 - PPO: ``DiagGaussianHead(1)`` without bounds and a state-independent
   ``log_std`` (init 0), unclipped actions stored, clipped to ``[-2, 2]`` for
@@ -25,7 +26,6 @@ minutes on one core) or ``--quick`` (SAC 3k, PPO 20k steps, 2 seeds).
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 
@@ -62,8 +62,7 @@ def ours_sac(seed: int, steps: int) -> float:
     env.action_space.seed(seed)
     low, high = env.action_space.low, env.action_space.high
     head = TanhGaussianHead(1, low, high)
-    half = float((high - low)[0] / 2)
-    sac = SAC((3,), head, SACConfig(target_entropy=-1.0 + math.log(half)), seed=seed)
+    sac = SAC((3,), head, SACConfig(), seed=seed)
     obs, _ = env.reset(seed=seed)
     for t in range(steps):
         if t < sac.config.learning_starts:

@@ -9,7 +9,7 @@ built (or by :func:`register_maniskill_envs`), because they load SAPIEN.
 
 import gymnasium as gym
 
-from envs.factory import ENV_NAMES, WAHBA, EnvConfig, make, make_from_config
+from envs.factory import ENV_NAMES, WAHBA, EnvConfig, make, make_envs, make_from_config
 from envs.maniskill.config import MANISKILL_TASKS, ManiSkillConfig
 from envs.maniskill.layout import POSE_ACTION_DIM, POSE_ACTION_LAYOUT, PoseActionLayout
 from envs.wahba import ROTATION_ACTION_DIM, WahbaBatch, WahbaConfig, WahbaEnv
@@ -28,6 +28,7 @@ __all__ = [
     "WahbaConfig",
     "WahbaEnv",
     "make",
+    "make_envs",
     "make_from_config",
     "register_envs",
     "register_maniskill_envs",

@@ -16,6 +16,11 @@ ManiSkill tasks           ``delta``,    ``PoseActionEnv``            ``(8,)`` po
                           pose``
 ========================  ============  ===========================  ==================
 
+An actor's environments come from :func:`make_envs`: one Wahba env or batch, or
+``num_envs`` ManiSkill envs (each its own single-env CPU simulator, all in the
+actor's process), which the actor steps in turn, with one batched policy call
+for all of them.
+
 Every env has ``observation_space`` and ``action_space`` (``Box``);
 ``WahbaBatch`` also has ``single_observation_space`` and
 ``single_action_space``. ``reset()`` gives ``(obs, info)`` and ``step(a)``
@@ -36,7 +41,7 @@ from envs.faults import FaultyEnv
 from envs.maniskill.config import MANISKILL_TASKS, ManiSkillConfig
 from envs.wahba import WahbaBatch, WahbaConfig, WahbaEnv
 
-__all__ = ["ENV_NAMES", "WAHBA", "EnvConfig", "make", "make_from_config"]
+__all__ = ["ENV_NAMES", "WAHBA", "EnvConfig", "make", "make_envs", "make_from_config"]
 
 #: The Wahba task's id (also registered with gymnasium).
 WAHBA = "bpp/Wahba-v0"
@@ -68,8 +73,9 @@ class EnvConfig(BaseModel):
         1,
         ge=1,
         description=(
-            "Problems per step. Wahba: > 1 gives a WahbaBatch. ManiSkill on the "
-            "CPU sim: 1 (run several actors for more)."
+            "Envs per actor. Wahba: > 1 gives a WahbaBatch. ManiSkill: that many "
+            "single-env CPU simulators in the actor's process, stepped in turn, the "
+            "policy acting on all of them in one batch."
         ),
     )
     wahba: WahbaConfig = Field(default_factory=WahbaConfig, description="Wahba problem settings.")
@@ -97,11 +103,6 @@ class EnvConfig(BaseModel):
             raise ValueError(
                 f"{self.name} has action modes {', '.join(allowed)}; got {self.action_mode!r}"
             )
-        if self.name != WAHBA and self.num_envs != 1:
-            raise ValueError(
-                f"{self.name}: the ManiSkill CPU sim runs one env per process "
-                f"(num_envs must be 1, got {self.num_envs}); run several actors instead"
-            )
         return self
 
     @property
@@ -112,7 +113,8 @@ class EnvConfig(BaseModel):
 
 def make_from_config(config: EnvConfig) -> gym.Env | WahbaBatch:
     """Build the environment ``config`` describes (see the module docstring); with
-    ``fault_at_step`` set, wrapped in a :class:`envs.faults.FaultyEnv`."""
+    ``fault_at_step`` set, wrapped in a :class:`envs.faults.FaultyEnv`. For a
+    ManiSkill task that is one env whatever ``num_envs`` says (see :func:`make_envs`)."""
     env: gym.Env | WahbaBatch
     if config.name == WAHBA:
         if config.num_envs > 1:
@@ -127,6 +129,19 @@ def make_from_config(config: EnvConfig) -> gym.Env | WahbaBatch:
     if config.fault_at_step is not None:
         return FaultyEnv(env, config.fault_at_step)  # type: ignore[return-value]
     return env
+
+
+def make_envs(config: EnvConfig) -> WahbaBatch | list[gym.Env]:
+    """An actor's environments: Wahba's one env or batch, or ``num_envs`` ManiSkill envs.
+
+    Returns a :class:`WahbaBatch` for Wahba with ``num_envs > 1``, else a list
+    (one ``WahbaEnv``, or ``num_envs`` ManiSkill envs built from ``config``; each
+    actor reseeds every episode, so their shared constructor seed does not matter).
+    """
+    if config.name == WAHBA:
+        env = make_from_config(config)
+        return env if config.num_envs > 1 else [env]  # type: ignore[return-value]
+    return [make_from_config(config) for _ in range(config.num_envs)]
 
 
 def make(

@@ -14,18 +14,22 @@ import gymnasium as gym
 import numpy as np
 
 from envs.factory import WAHBA, EnvConfig
+from envs.maniskill.config import resolve_workspace
 from envs.maniskill.layout import POSE_ACTION_DIM, POSE_ACTION_LAYOUT
 from envs.wahba import wahba_action_space, wahba_observation_space
 
-__all__ = ["STATE_OBS_DIM", "spaces_from_config"]
+__all__ = ["REACH_RELATIVE_DIM", "STATE_OBS_DIM", "spaces_from_config"]
 
-#: Size of the ``obs_mode="state"`` observation of each ManiSkill task (mani-skill 3.0.1).
+#: Size of the ``obs_mode="state"`` observation of each ManiSkill task (mani-skill 3.0.1);
+#: ReachPose-v1's with ``relative_observation`` off (on adds :data:`REACH_RELATIVE_DIM`).
 STATE_OBS_DIM = {
     "ReachPose-v1": 32,
     "PickCube-v1": 42,
     "LiftPegUpright-v1": 32,
     "PegInsertionSide-v1": 43,
 }
+#: ReachPose-v1's ``target_minus_tcp``: a position difference and a quaternion.
+REACH_RELATIVE_DIM = 7
 
 
 def spaces_from_config(config: EnvConfig) -> tuple[gym.spaces.Box, gym.spaces.Box]:
@@ -37,11 +41,14 @@ def spaces_from_config(config: EnvConfig) -> tuple[gym.spaces.Box, gym.spaces.Bo
     """
     if config.name == WAHBA:
         return wahba_observation_space(config.wahba), wahba_action_space()
-    obs = gym.spaces.Box(-np.inf, np.inf, shape=(STATE_OBS_DIM[config.name],), dtype=np.float32)
+    obs_dim = STATE_OBS_DIM[config.name]
+    if config.name == "ReachPose-v1" and config.maniskill.reach_pose.relative_observation:
+        obs_dim += REACH_RELATIVE_DIM
+    obs = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
     low = np.full(POSE_ACTION_DIM, -1.0, dtype=np.float32)
     high = np.full(POSE_ACTION_DIM, 1.0, dtype=np.float32)
     if config.resolved_action_mode == "next_best_pose":
-        pose = config.maniskill.pose_action
-        low[POSE_ACTION_LAYOUT.translation] = pose.workspace_low
-        high[POSE_ACTION_LAYOUT.translation] = pose.workspace_high
+        box_low, box_high = resolve_workspace(config.name, config.maniskill)
+        low[POSE_ACTION_LAYOUT.translation] = box_low
+        high[POSE_ACTION_LAYOUT.translation] = box_high
     return obs, gym.spaces.Box(low, high, dtype=np.float32)

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from envs import WahbaBatch, make_from_config
+from envs import WahbaBatch, make_envs, make_from_config
 from envs.wahba import WahbaEnv
 from services.config import RunConfig
 from services.messages import TransitionBatch, Weights, from_flat
@@ -282,8 +282,7 @@ class Actor:
     ) -> None:
         rebuild = None
         if envs is None:
-            built = make_from_config(config.env)
-            envs = built if isinstance(_unwrapped(built), WahbaBatch) else [built]
+            envs = make_envs(config.env)
             rebuild = lambda: make_from_config(config.env)  # noqa: E731
         self.config = config
         self.actor_id = actor_id or f"{config.run_id}-actor{actor_index}"

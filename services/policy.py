@@ -17,7 +17,7 @@ from bpp.algos import PPOPolicy, SACPolicy
 from bpp.distributions.base import PolicyHead
 from bpp.distributions.gaussian import DiagGaussianHead, TanhGaussianHead
 from bpp.distributions.heads import make_head
-from bpp.distributions.pose import BinghamRotationHead, PoseHead
+from bpp.distributions.pose import TRANSLATION, BinghamRotationHead, PoseHead
 from services.config import HeadConfig, RunConfig
 
 __all__ = ["build_head", "build_policy", "ppo_state_independent"]
@@ -28,6 +28,9 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
 
     Box kinds take their size and bounds from the space; rotation and pose
     kinds must produce actions of the space's size (ValueError otherwise).
+    Pose kinds take their translation's box from the space (the workspace in
+    ``next_best_pose`` mode, ``[-1, 1]^3`` in ``delta``), so that a fresh
+    policy's translations lie inside it.
     """
     if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
         raise ValueError(f"policy heads need a 1-D Box action space, got {action_space}")
@@ -54,6 +57,16 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
         )
     if "pose" in config.kind:
         options["gripper"] = config.gripper
+        low, high = action_space.low[TRANSLATION], action_space.high[TRANSLATION]
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(
+                f"pose head kind {config.kind!r} needs a bounded translation in the action "
+                f"space, got low={low.tolist()} high={high.tolist()}"
+            )
+        options.update(
+            translation_low=low.astype(np.float64).tolist(),
+            translation_high=high.astype(np.float64).tolist(),
+        )
     return make_head(config.kind, action_dim=dim, **options)
 
 

@@ -173,9 +173,25 @@ def test_gpp_rotation_heads() -> None:
     torch.testing.assert_close(tanh_mode, torch.full((1, 4), math.tanh(0.5)))
 
 
-def test_target_entropy_is_minus_action_dim() -> None:
+def test_target_entropy_is_sb3s_minus_action_dim_in_the_unit_box() -> None:
     assert DiagGaussianHead(5).default_target_entropy() == -5.0
-    assert TanhGaussianHead(1, -2.0, 2.0).default_target_entropy() == -1.0
+    assert TanhGaussianHead(2, -1.0, 1.0).default_target_entropy() == -2.0
+    # SB3 rescales [-2, 2] to [-1, 1] and targets -1 there; in action units
+    # every entropy is log(2) higher, and so is the target.
+    assert TanhGaussianHead(1, -2.0, 2.0).default_target_entropy() == pytest.approx(
+        -1.0 + math.log(2.0)
+    )
+    box = TanhGaussianHead(3, [0.2, -0.5, 0.0], [0.6, 0.5, 0.1])
+    assert box.default_target_entropy() == pytest.approx(-3.0 + math.log(0.2 * 0.5 * 0.05))
+    assert DiagGaussianHead(1, -2.0, 2.0).default_target_entropy() == pytest.approx(
+        -1.0 + math.log(2.0)
+    )
+    # The same policy (in unit scale) on a wider box has its entropy raised by the
+    # same amount as the target: the entropy term asks for the same concentration.
+    params = torch.tensor([[0.3, -1.0]])
+    narrow = TanhGaussianHead(1, -1.0, 1.0).distribution(params).entropy()
+    wide = TanhGaussianHead(1, -2.0, 2.0).distribution(params).entropy()
+    torch.testing.assert_close(wide - narrow, torch.tensor([math.log(2.0)]))
 
 
 @pytest.mark.parametrize(

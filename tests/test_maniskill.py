@@ -24,8 +24,8 @@ from envs.maniskill.config import ManiSkillConfig
 from envs.maniskill.layout import POSE_ACTION_LAYOUT
 from envs.maniskill.pose_action import (
     MAX_STEP_ROTATION_FRACTION,
+    clip_rotation,
     quat_to_euler_xyz,
-    scale_rotation,
     unit_quaternion,
     validate_pose_action,
 )
@@ -109,12 +109,15 @@ def test_validate_rejects_bad_actions(bad: list[float], message: str) -> None:
         validate_pose_action(bad)
 
 
-def test_scale_rotation_keeps_axis_and_scales_angle() -> None:
+def test_clip_rotation_keeps_axis_and_saturates_angle() -> None:
     q = unit_quaternion([math.cos(1.2), 0.0, math.sin(1.2), 0.0])  # 2.4 rad about +y
-    w, x, y, z = scale_rotation(q, 0.1)
-    assert math.isclose(2.0 * math.atan2(y, w), 2.4 / math.pi * 0.1, rel_tol=1e-12)
+    w, x, y, z = clip_rotation(q, 0.1)
+    assert math.isclose(2.0 * math.atan2(y, w), 0.1, rel_tol=1e-12)
     assert x == 0.0 and z == 0.0 and y > 0.0
-    assert scale_rotation((1.0, 0.0, 0.0, 0.0), 0.1) == (1.0, 0.0, 0.0, 0.0)
+    # A rotation within the limit is sent as it is, so the error rotation converges.
+    small = unit_quaternion([math.cos(0.03), 0.0, 0.0, -math.sin(0.03)])  # 0.06 rad about -z
+    assert clip_rotation(small, 0.1) == small
+    assert clip_rotation((1.0, 0.0, 0.0, 0.0), 0.1) == (1.0, 0.0, 0.0, 0.0)
 
 
 def test_factory_rejects_bad_config() -> None:
@@ -122,10 +125,28 @@ def test_factory_rejects_bad_config() -> None:
         envs.make("Reach-v9")
     with pytest.raises(ValueError, match="action modes delta, next_best_pose"):
         envs.make("PickCube-v1", action_mode="rotation")
-    with pytest.raises(ValueError, match="num_envs must be 1"):
-        envs.make("PickCube-v1", num_envs=4)
     with pytest.raises(ValueError, match="workspace"):
         ManiSkillConfig(pose_action={"workspace_low": (1, 0, 0), "workspace_high": (0, 1, 1)})
+    with pytest.raises(ValueError, match="both workspace_low and workspace_high"):
+        ManiSkillConfig(pose_action={"workspace_low": (0, 0, 0)})
+    with pytest.raises(ValueError, match="lingering"):
+        ManiSkillConfig(reward_mode="dense")  # episode_end 'success' by default
+    assert ManiSkillConfig(reward_mode="dense", episode_end="time_limit").reward_offset == 0.0
+    assert ManiSkillConfig().reward_offset == -1.0
+
+
+def test_workspaces_resolve_per_task() -> None:
+    from envs.maniskill.config import DEFAULT_WORKSPACE, TASK_WORKSPACES, resolve_workspace
+
+    config = ManiSkillConfig()
+    reach = config.reach_pose
+    low, high = resolve_workspace("ReachPose-v1", config)
+    np.testing.assert_allclose(low, np.array(reach.target_low) - reach.workspace_margin)
+    np.testing.assert_allclose(high, np.array(reach.target_high) + reach.workspace_margin)
+    assert resolve_workspace("PickCube-v1", config) == TASK_WORKSPACES["PickCube-v1"]
+    assert resolve_workspace("LiftPegUpright-v1", config) == DEFAULT_WORKSPACE
+    own = ManiSkillConfig(pose_action={"workspace_low": (0, 0, 0), "workspace_high": (1, 1, 1)})
+    assert resolve_workspace("ReachPose-v1", own) == ((0, 0, 0), (1, 1, 1))
 
 
 # -------------------------------------------------------------------- simulator
@@ -159,7 +180,7 @@ def test_largest_step_rotation_is_not_clipped_by_controller() -> None:
     for axis in rng.normal(size=(2000, 3)):
         axis /= np.linalg.norm(axis)
         q = unit_quaternion([0.0, *axis])  # 180 degrees: the largest rotation
-        step = scale_rotation(q, MAX_STEP_ROTATION_FRACTION * limit)
+        step = clip_rotation(q, MAX_STEP_ROTATION_FRACTION * limit)
         assert np.linalg.norm(quat_to_euler_xyz(step)) < limit
 
 
@@ -216,10 +237,13 @@ def test_task_resets_and_steps(task: str, mode: str) -> None:
         assert isinstance(reward, float) and math.isfinite(reward)
         assert isinstance(terminated, bool) and isinstance(truncated, bool)
         assert isinstance(info["success"], bool)
-        if task == "ReachPose-v1" and mode == "delta":  # one control step: one dense reward
+        assert -1.0 <= reward <= 0.0  # normalized dense, shifted: success ends the episode
+        if task == "ReachPose-v1":  # the reward of the state the step leaves
             weight = env.env.unwrapped.task_config.rotation_weight
-            expected = -(info["position_error"] + weight * info["chordal_error"])
-            assert reward == pytest.approx(expected, rel=1e-6)
+            error = info["position_error"] + weight * info["chordal_error"]
+            steepness = env.env.unwrapped.task_config.reward_steepness
+            expected = 0.0 if info["success"] else -math.tanh(steepness * error)
+            assert reward == pytest.approx(expected, rel=1e-5, abs=1e-6)
     env.close()
 
 
@@ -244,8 +268,8 @@ def test_delta_step_commands_the_documented_pose(pick_delta) -> None:
     env.step(action)
     # Translation: 0.1 m per unit, base axes.
     np.testing.assert_allclose(arm._target_pose.p[0].numpy(), p0 + 0.1 * t, atol=1e-6)
-    # Rotation: theta / pi * 0.099 rad about +z, left-multiplied (base frame).
-    angle = 0.5 * MAX_STEP_ROTATION_FRACTION * 0.1
+    # Rotation: min(theta, 0.099) rad about +z, left-multiplied (base frame).
+    angle = MAX_STEP_ROTATION_FRACTION * 0.1
     delta = np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
     expected = _quat_mul(delta, np.array(q0))
     assert _angle(arm._target_pose.q[0].numpy().astype(np.float64), expected) < 1e-5
@@ -265,7 +289,12 @@ def test_delta_clips_target_to_workspace() -> None:
         "LiftPegUpright-v1",
         action_mode="delta",
         seed=0,
-        maniskill={"pose_action": {"workspace_high": (0.85, 0.5, ceiling)}},
+        maniskill={
+            "pose_action": {
+                "workspace_low": (0.2, -0.5, 0.005),
+                "workspace_high": (0.85, 0.5, ceiling),
+            }
+        },
     )
     env.reset()
     p0, _ = env.tcp_pose_at_base()
@@ -347,42 +376,118 @@ def test_next_best_pose_reaches_reachable_target(pick_pose) -> None:
     target_q = _quat_mul(turn, np.array(q0))
     target_p = p0 + np.array([0.05, 0.05, 0.1])
     _, _, _, _, info = env.step(np.concatenate([target_p, target_q, [1.0]]))
-    assert info["target_reached"]
-    assert 1 < info["control_steps"] < env.config.hold_steps
+    assert info["ik_converged"] and info["target_reached"]
+    assert 1 < info["control_steps"] < env.config.hold_steps  # the hold ended on settling
     p1, q1 = env.tcp_pose_at_base()
     assert np.linalg.norm(p1 - target_p) <= env.config.position_tolerance
     assert _angle(np.array(q1), target_q) <= math.radians(env.config.rotation_tolerance_deg)
+    # Held steps skip ManiSkill's observation, but every control step is counted.
+    assert int(env.env.unwrapped.elapsed_steps[0]) == info["control_steps"]
+
+
+@sim
+def test_next_best_pose_observation_is_the_final_state(pick_pose) -> None:
+    env = pick_pose
+    env.reset(seed=3)
+    obs, *_ = env.step(np.array([0.6, 0.05, 0.2, 0.0, 1.0, 0.0, 0.0, -1.0]))
+    art = env._articulation
+    np.testing.assert_allclose(obs[:9], art.qpos, atol=1e-6)  # qpos leads the state vector
+    np.testing.assert_allclose(obs[9:18], art.qvel, atol=1e-6)
+    assert np.abs(art.qvel).max() <= env.config.settle_speed  # settled, not cut off
 
 
 @sim
 def test_next_best_pose_clips_target_to_workspace(pick_pose) -> None:
     env = pick_pose
     env.reset(seed=0)
-    arm = env.env.unwrapped.agent.controller.controllers["arm"]
-    _, _, _, _, info = env.step(np.array([5.0, 0.0, -1.0, 0, 1, 0, 0, 1.0]))
     high, low = env.config.workspace_high, env.config.workspace_low
-    np.testing.assert_allclose(arm._target_pose.p[0].numpy(), [high[0], 0.0, low[2]], atol=1e-6)
-    assert info["control_steps"] == env.config.hold_steps  # out of reach: held to the end
+    clipped = np.array([high[0], 0.0, low[2] + 0.1])
+    # Far beyond the box: sent as the clipped target, which is reachable.
+    _, _, _, _, info = env.step(np.array([5.0, 0.0, low[2] + 0.1, 0, 1, 0, 0, 1.0]))
+    p1, _ = env.tcp_pose_at_base()
+    assert info["ik_converged"]
+    assert np.linalg.norm(p1 - clipped) <= env.config.position_tolerance
+
+
+def _reach_error(env) -> float:
+    info = env.env.unwrapped.evaluate()
+    return float(info["position_error"][0])
+
+
+@sim
+def test_unreachable_command_moves_the_arm_within_joint_limits() -> None:
+    """Best-effort IK: a command the arm cannot meet still moves it as far towards it as
+    it can, with every joint target inside the limits, and pays for where the arm went;
+    it is no way to hold still (ManiSkill's pd_ee_pose keeps the joints when its IK fails)."""
+    wide = {"workspace_low": (-1.5, -1.5, -0.5), "workspace_high": (1.5, 1.5, 1.5)}
+    env = envs.make(
+        "ReachPose-v1", action_mode="next_best_pose", seed=0, maniskill={"pose_action": wide}
+    )
+    try:
+        obs, _ = env.reset(seed=4)
+        start_error = _reach_error(env)
+        p0, q0 = env.tcp_pose_at_base()
+        _, stay_reward, *_ = env.step(np.concatenate([p0, q0, [1.0]]))
+        obs, _ = env.reset(seed=4)
+        target = obs[18:25].astype(np.float64)
+        # Along the line through the target, 1.4 m from the base: beyond the Panda's reach.
+        direction = (target[:3] - p0) / np.linalg.norm(target[:3] - p0)
+        along = direction @ p0
+        far = p0 + direction * (-along + math.sqrt(along**2 - p0 @ p0 + 1.4**2))
+        assert np.linalg.norm(far) == pytest.approx(1.4)
+        _, reward, _, _, info = env.step(np.concatenate([far, target[3:], [1.0]]))
+        assert not info["ik_converged"] and not info["target_reached"]
+        assert 0.0 < info["ik_fraction"] < 1.0
+        arm = env.env.unwrapped.agent.controller.controllers["arm"]
+        q_target = arm._target_qpos[0].numpy()
+        limits = np.concatenate([j.get_limits() for j in env._articulation.get_active_joints()])
+        assert np.all(q_target >= limits[:7, 0]) and np.all(q_target <= limits[:7, 1])
+        p1, _ = env.tcp_pose_at_base()
+        assert np.linalg.norm(far - p1) < np.linalg.norm(far - p0) - 0.1  # went towards it
+        assert _reach_error(env) < start_error
+        assert reward > stay_reward
+    finally:
+        env.close()
+
+
+@sim
+def test_reach_pose_targets_are_reachable_within_joint_limits(reach_pose) -> None:
+    task = reach_pose.env.unwrapped
+    for seed in range(40):
+        reach_pose.reset(seed=seed)
+        qpos0 = reach_pose._articulation.qpos
+        import sapien
+
+        target = sapien.Pose(p=task._target_p[0].numpy(), q=task._target_q[0].numpy())
+        solution = task._ik.solve(target, qpos0)
+        assert solution.converged, seed
+        assert task._ik.within_limits(solution.qpos)
 
 
 @sim
 def test_reach_pose_success_reward_and_targets(reach_pose) -> None:
     cfg = reach_pose.env.unwrapped.task_config
     obs, _ = reach_pose.reset(seed=2)
-    target, tcp = obs[18:25], obs[25:32]
-    assert target[3] >= 0.0 and tcp[3] >= 0.0
+    target, tcp, relative = obs[18:25], obs[25:32], obs[32:39]
+    assert obs.shape == (39,)
+    assert target[3] >= 0.0 and tcp[3] >= 0.0 and relative[3] >= 0.0
+    np.testing.assert_allclose(relative[:3], target[:3] - tcp[:3], atol=1e-6)
+    turn = _quat_mul(target[3:].astype(np.float64), np.array([1, -1, -1, -1]) * tcp[3:])
+    assert _angle(turn, relative[3:].astype(np.float64)) < 1e-4
     assert np.all(target[:3] >= cfg.target_low) and np.all(target[:3] <= cfg.target_high)
     assert _angle(target[3:].astype(np.float64), GRIPPER_DOWN) <= math.radians(
         cfg.max_orientation_angle_deg
     )
-    # Sending the target as the next best pose solves the task.
+    # A pose off the target costs; sending the target solves the task and costs nothing.
+    _, reward, terminated, _, info = reach_pose.step(
+        np.concatenate([target[:3] + [0.0, 0.0, 0.05], target[3:], [1.0]])
+    )
+    assert not terminated and -1.0 < reward < -0.1
     _, reward, terminated, _, info = reach_pose.step(np.concatenate([target, [1.0]]))
     assert info["success"] and terminated
     assert info["position_error"] <= cfg.position_threshold
     assert info["rotation_error"] <= math.radians(cfg.rotation_threshold_deg)
-    # The dense reward of the last control step; the returned one sums them.
-    last = -(info["position_error"] + cfg.rotation_weight * info["chordal_error"])
-    assert reward <= last < 0.0
+    assert reward == 0.0  # the last held step's reward (normalized 1, shifted by -1), not a sum
 
 
 @sim
@@ -439,3 +544,86 @@ def test_spaces_from_config_match_the_built_env(task, mode):
         np.testing.assert_array_equal(env.action_space.high, action.high)
     finally:
         env.close()
+
+
+def _run_episode(env, policy, seed: int) -> tuple[float, dict, bool, int]:
+    env.reset(seed=seed)
+    total, steps = 0.0, 0
+    while True:
+        _, reward, terminated, truncated, info = env.step(policy(env))
+        total += reward
+        steps += 1
+        if terminated or truncated:
+            return total, info, terminated, steps
+
+
+@sim
+@pytest.mark.parametrize(
+    ("task", "mode"),
+    [
+        ("ReachPose-v1", "next_best_pose"),
+        ("ReachPose-v1", "delta"),
+        ("PickCube-v1", "next_best_pose"),
+        ("PickCube-v1", "delta"),
+    ],
+)
+def test_scripted_oracle_succeeds_through_the_adapter(task: str, mode: str) -> None:
+    from envs.maniskill.oracles import oracle_for
+
+    env = envs.make(task, action_mode=mode, seed=0)
+    oracle = oracle_for(task)
+    try:
+        for seed in (100, 101, 102):
+            total, info, terminated, steps = _run_episode(env, oracle, seed)
+            assert info["success"] and terminated, (seed, info)
+            assert -float(steps) <= total <= 0.0
+            if mode == "next_best_pose":
+                assert steps == (1 if task == "ReachPose-v1" else 4)
+    finally:
+        env.close()
+
+
+@sim
+@pytest.mark.parametrize("mode", ["next_best_pose", "delta"])
+def test_pick_cube_success_pays_more_than_hovering_over_the_goal(mode: str) -> None:
+    """Under PickCube-v1's own dense reward, which is positive while the episode ends on
+    success, hovering 4 cm above the goal out-earned placing the cube (110 against 43):
+    the return-maximising policy avoided success. The defaults must reward success."""
+    from envs.maniskill.oracles import PickCubeHover, PickCubeOracle
+
+    env = envs.make("PickCube-v1", action_mode=mode, seed=0)
+    try:
+        for seed in (200, 201):
+            success, _, succeeded, _ = _run_episode(env, PickCubeOracle(), seed)
+            hover, info, ended, _ = _run_episode(env, PickCubeHover(0.04), seed)
+            assert succeeded and not ended and not info["success"]
+            assert success > hover + 1.0, (seed, success, hover)
+    finally:
+        env.close()
+
+
+@sim
+def test_an_actor_steps_several_maniskill_envs_with_one_policy_call() -> None:
+    from services.actor import Actor
+    from services.config import RunConfig
+
+    config = RunConfig(
+        env={"name": "PickCube-v1", "action_mode": "delta", "num_envs": 3},
+        algo="sac",
+        head={"kind": "bpp_pose_tanh"},
+    )
+    actor = Actor(config, actor_index=0, random_steps=0)
+    try:
+        assert actor.group.n_envs == 3 and len(actor.group.envs) == 3
+        calls = []
+        act = actor.policy.act
+        actor.policy.act = lambda x, *a, **k: calls.append(x.shape) or act(x, *a, **k)
+        actor.version = 0  # act with the initial weights
+        batch = actor.collect(4, warmup=False)
+        assert batch.obs.shape[:2] == (4, 3)
+        assert calls == [(3, 42)] * 4  # one batched call per vector step
+        # The three envs run three different episodes.
+        first = batch.obs[0]
+        assert not np.array_equal(first[0], first[1]) and not np.array_equal(first[1], first[2])
+    finally:
+        actor.close()

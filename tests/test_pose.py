@@ -254,3 +254,81 @@ def test_align_samples_puts_each_sample_in_its_modes_hemisphere() -> None:
     assert bool(((q * dist.mode[:, QUATERNION]).sum(-1) >= 0).all())
     (g,) = torch.autograd.grad((q.sum() + log_prob.sum()), params)
     assert bool(torch.isfinite(g).all()) and bool((g[:, 3:19].abs().sum(-1) > 0).all())
+
+
+# ------------------------------------------------------- translation in the action's units
+
+
+def _next_best_pose_space(task: str = "ReachPose-v1"):
+    from envs import EnvConfig
+    from envs.spaces import spaces_from_config
+
+    return spaces_from_config(EnvConfig(name=task, action_mode="next_best_pose"))
+
+
+@pytest.mark.parametrize("kind", ["bpp_pose_tanh", "gpp_pose_tanh"])
+def test_fresh_sac_pose_policy_acts_inside_the_workspace(kind: str) -> None:
+    """next_best_pose translations are metres in the workspace box; a head on (-1, 1)^3
+    put 64-72 % of a fresh policy's translations outside it, where the env's clip
+    gives one outcome to many actions."""
+    from bpp.algos import SACPolicy
+    from bpp.networks import NetworkConfig
+    from services.config import HeadConfig
+    from services.policy import build_head
+
+    obs_space, space = _next_best_pose_space()
+    low, high = space.low[TRANSLATION], space.high[TRANSLATION]
+    assert (high - low).max() < 1.0  # the box is small against (-1, 1)
+    torch.manual_seed(0)
+    head = build_head(HeadConfig(kind=kind), space)
+    policy = SACPolicy(obs_space.shape, head, NetworkConfig(hidden=[64, 64]))
+    obs = torch.randn(512, *obs_space.shape)
+    with torch.no_grad():
+        dist = policy.distribution(obs)
+        samples, mode = dist.sample(), dist.mode
+    for actions in (samples, mode):
+        t = actions[:, TRANSLATION].numpy()
+        assert (t >= low).all() and (t <= high).all()
+        g = actions[:, GRIPPER].numpy()
+        assert (g >= -1.0).all() and (g <= 1.0).all()
+    # Spread over the box, not piled on one wall: the mean sample is near its centre.
+    centre, half = (high + low) / 2, (high - low) / 2
+    assert (abs(samples[:, TRANSLATION].mean(0).numpy() - centre) < 0.25 * half).all()
+
+
+@pytest.mark.parametrize("kind", ["bpp_pose", "gpp_pose"])
+def test_ppo_pose_head_maps_its_gaussian_onto_the_workspace(kind: str) -> None:
+    from services.config import HeadConfig
+    from services.policy import build_head
+
+    _, space = _next_best_pose_space("PickCube-v1")
+    low = torch.as_tensor(space.low[TRANSLATION], dtype=torch.float64)
+    high = torch.as_tensor(space.high[TRANSLATION], dtype=torch.float64)
+    head = build_head(HeadConfig(kind=kind), space)
+    params = torch.zeros(2, head.n_params, dtype=torch.float64)
+    params[0, head.rotation.n_params : head.rotation.n_params + 3] = 1.0  # mean u = 1
+    dist = head.distribution(params)
+    mode = dist.mode[:, TRANSLATION]
+    torch.testing.assert_close(mode[1], (high + low) / 2)  # u = 0: the centre
+    torch.testing.assert_close(mode[0], high)  # u = 1: the upper corner
+    # The density is of the action in metres: log N(u) - sum log h.
+    a = dist.sample()
+    u = (a[:, TRANSLATION] - (high + low) / 2) / ((high - low) / 2)
+    expected = Normal(params[:, head.rotation.n_params : head.rotation.n_params + 3], 1.0)
+    log_t = expected.log_prob(u).sum(-1) - ((high - low) / 2).log().sum()
+    torch.testing.assert_close(dist.translation.log_prob(a[:, TRANSLATION]), log_t)
+
+
+def test_pose_head_target_entropy_follows_the_translation_box() -> None:
+    import math as _math
+
+    bounded = BPPPoseHead(
+        squash=True, translation_low=[0.3, -0.25, 0.1], translation_high=[0.7, 0.25, 0.5]
+    )
+    shift = _math.log(0.2) + _math.log(0.25) + _math.log(0.2)
+    unit = BPPPoseHead(squash=True).default_target_entropy()
+    assert bounded.default_target_entropy() == pytest.approx(unit + shift)
+    with pytest.raises(ValueError, match="both translation_low and translation_high"):
+        make_head("bpp_pose", translation_low=[0, 0, 0])
+    with pytest.raises(ValueError, match="only apply to pose kinds"):
+        make_head("bpp_rotation", translation_low=0.0, translation_high=1.0)

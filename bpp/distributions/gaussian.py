@@ -55,6 +55,7 @@ __all__ = [
     "TanhGaussianHead",
     "log_one_minus_tanh_sq",
     "split_mean_log_std",
+    "unit_box_target_entropy",
 ]
 
 #: SB3's clamp on a squashed Gaussian's log standard deviation.
@@ -120,6 +121,20 @@ def _bounds(
     if not bool((hi > lo).all()):
         raise ValueError(f"action bounds need low < high everywhere, got low={lo}, high={hi}")
     return (hi + lo) / 2.0, (hi - lo) / 2.0
+
+
+def unit_box_target_entropy(action_dim: int, bounds: tuple[Tensor, Tensor] | None) -> float:
+    """SB3's SAC target entropy ``-d``, moved from the unit box to the action box.
+
+    SB3 rescales every bounded action space to ``[-1, 1]^d`` and asks for an
+    entropy of ``-d`` there. Our densities live in action units, where an
+    affine map with half-ranges ``h_j`` adds ``sum_j log h_j`` to every
+    entropy, so the same concentration is ``-d + sum_j log h_j``. Without
+    bounds (``None``) it is ``-d``.
+    """
+    if bounds is None:
+        return -float(action_dim)
+    return -float(action_dim) + float(bounds[1].log().sum())
 
 
 def _check_action_dim(action_dim: int) -> None:
@@ -299,7 +314,8 @@ class DiagGaussianHead(PolicyHead):
             the network's unit-scale Gaussian is mapped affinely onto the box
             (not clipped; see the module docstring).
 
-    SAC target entropy: ``-d`` (SB3's heuristic).
+    SAC target entropy: SB3's ``-d`` in the unit box, which is
+    ``-d + sum_j log h_j`` in action units (:func:`unit_box_target_entropy`).
     """
 
     def __init__(
@@ -321,7 +337,7 @@ class DiagGaussianHead(PolicyHead):
         return DiagGaussian(mean, log_std, centre, half)
 
     def default_target_entropy(self) -> float:
-        return -float(self.action_dim)
+        return unit_box_target_entropy(self.action_dim, self._bounds)
 
 
 class TanhGaussianHead(PolicyHead):
@@ -331,7 +347,8 @@ class TanhGaussianHead(PolicyHead):
         action_dim: ``d``.
         low, high: action bounds (``d`` entries or a scalar), both required.
 
-    SAC target entropy: ``-d`` (SB3's heuristic).
+    SAC target entropy: SB3's ``-d`` in the unit box, ``-d + sum_j log h_j`` in
+    action units (:func:`unit_box_target_entropy`).
     """
 
     def __init__(
@@ -354,7 +371,7 @@ class TanhGaussianHead(PolicyHead):
         return TanhDiagGaussian(mean, log_std, centre, half)
 
     def default_target_entropy(self) -> float:
-        return -float(self.action_dim)
+        return unit_box_target_entropy(self.action_dim, self._bounds)
 
 
 class GPPRotationHead(DiagGaussianHead):

@@ -16,6 +16,9 @@ kind                   n_params   action_dim  what
 
 Pose kinds with ``gripper=False`` have 25 (BPP) or 14 (GPP) params and 7-D
 actions; :mod:`bpp.distributions.pose` explains the counts and the layouts.
+Their translation lives in ``[translation_low, translation_high]`` (default
+``[-1, 1]^3``; ``next_best_pose`` tasks pass their workspace), their gripper in
+``[-1, 1]``.
 """
 
 from __future__ import annotations
@@ -60,6 +63,8 @@ def make_head(
     low: Sequence[float] | Tensor | float | None = None,
     high: Sequence[float] | Tensor | float | None = None,
     gripper: bool = True,
+    translation_low: Sequence[float] | Tensor | float | None = None,
+    translation_high: Sequence[float] | Tensor | float | None = None,
     z_max: float = 500.0,
     normalizer: str = "exact",
     rsample_grad: str = "unbiased",
@@ -75,6 +80,8 @@ def make_head(
         low, high: action bounds, only for ``gaussian`` (optional) and
             ``tanh_gaussian`` (required).
         gripper: pose kinds only: include the gripper part.
+        translation_low, translation_high: pose kinds only: the translation's
+            box (both or neither; default ``[-1, 1]^3``).
         z_max, normalizer, rsample_grad, mode_first, align_samples: Bingham kinds
             only (see :class:`BinghamRotationHead`).
 
@@ -86,11 +93,18 @@ def make_head(
         raise ValueError(f"unknown head kind {kind!r}; allowed kinds: {', '.join(HEAD_KINDS)}")
     if kind not in _BOX_KINDS and (low is not None or high is not None):
         raise ValueError(
-            f"head kind {kind!r} takes no action bounds; rotation and pose heads define "
-            "their own (pose translation and gripper live in (-1, 1) when squashed)"
+            f"head kind {kind!r} takes no action bounds; rotation heads define their own "
+            "and pose kinds take translation_low and translation_high"
         )
     if kind not in _POSE_KINDS and not gripper:
         raise ValueError(f"gripper=False only applies to pose kinds, not {kind!r}")
+    if (translation_low is None) != (translation_high is None):
+        raise ValueError("give both translation_low and translation_high, or neither")
+    if kind not in _POSE_KINDS and translation_low is not None:
+        raise ValueError(f"translation bounds only apply to pose kinds, not {kind!r}")
+    box: dict[str, Sequence[float] | Tensor | float] = {}
+    if translation_low is not None and translation_high is not None:
+        box = {"translation_low": translation_low, "translation_high": translation_high}
     if kind not in _BINGHAM_KINDS and (
         z_max != 500.0
         or normalizer != "exact"
@@ -131,6 +145,7 @@ def make_head(
         head = BPPPoseHead(
             squash=kind == "bpp_pose_tanh",
             gripper=gripper,
+            **box,
             z_max=z_max,
             normalizer=normalizer,
             rsample_grad=rsample_grad,
@@ -138,7 +153,7 @@ def make_head(
             align_samples=align_samples,
         )
     else:
-        head = GPPPoseHead(squash=kind == "gpp_pose_tanh", gripper=gripper)
+        head = GPPPoseHead(squash=kind == "gpp_pose_tanh", gripper=gripper, **box)
     if action_dim is not None and action_dim != head.action_dim:
         raise ValueError(
             f"head kind {kind!r} produces {head.action_dim}-D actions, but action_dim={action_dim}"

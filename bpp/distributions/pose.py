@@ -42,6 +42,7 @@ an 11 degree standard deviation of the rotation angle about each axis
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Literal
 
 import torch
@@ -338,30 +339,45 @@ class PoseHead(PolicyHead):
         return sum(h.default_target_entropy() for h in parts)
 
 
-def _gaussian_part(action_dim: int, squash: bool) -> PolicyHead:
-    """Translation or gripper head: squashed onto ``(-1, 1)`` for SAC, plain for PPO."""
+Bounds = Sequence[float] | Tensor | float
+
+
+def _gaussian_part(action_dim: int, squash: bool, low: Bounds, high: Bounds) -> PolicyHead:
+    """Translation or gripper head on the box ``[low, high]``: squashed onto it for SAC
+    (``a = c + h tanh(u)``), affine for PPO (``a = c + h u``, not clipped: the env clips)."""
     if squash:
-        return TanhGaussianHead(action_dim, -1.0, 1.0)
-    return DiagGaussianHead(action_dim)
+        return TanhGaussianHead(action_dim, low, high)
+    return DiagGaussianHead(action_dim, low, high)
 
 
 class BPPPoseHead(PoseHead):
     """BPP pose: Bingham rotation (19) + Gaussian translation (6) + Gaussian gripper (2) = 27.
 
     Args:
-        squash: tanh-squash translation and gripper onto ``(-1, 1)`` (SAC, as
-            ManiSkill's normalised ``pd_ee_delta_pose`` actions); ``False`` for PPO.
+        squash: tanh-squash translation and gripper onto their boxes (SAC);
+            ``False`` maps a plain Gaussian affinely onto them (PPO).
         gripper: include the gripper part (``False``: 25 params, 7-D actions).
+        translation_low, translation_high: the translation's box, in the
+            action's units (3 entries or a scalar; default ``[-1, 1]^3``, the
+            ``delta`` mode's). ``next_best_pose`` actions are absolute
+            positions in metres, and their box is the task's workspace: a
+            head on ``[-1, 1]^3`` there would put most of its mass outside the
+            workspace, where the env's clip gives every action one outcome.
+            The gripper's box is always ``[-1, 1]``.
         z_max, normalizer, rsample_grad, mode_first, align_samples: as
             :class:`BinghamRotationHead`.
 
-    SAC target entropy: ``bingham_target_entropy() - 3 - 1 ~ -6.10`` with a gripper.
+    SAC target entropy: ``bingham_target_entropy() - 3 - 1 ~ -6.10`` with a
+    gripper and the unit translation box; a box of half-ranges ``h`` adds
+    ``sum log h`` (:func:`~bpp.distributions.gaussian.unit_box_target_entropy`).
     """
 
     def __init__(
         self,
         squash: bool = False,
         gripper: bool = True,
+        translation_low: Bounds = -1.0,
+        translation_high: Bounds = 1.0,
         z_max: float = 500.0,
         normalizer: str = "exact",
         rsample_grad: RsampleGrad = "unbiased",
@@ -376,8 +392,8 @@ class BPPPoseHead(PoseHead):
                 mode_first=mode_first,
                 align_samples=align_samples,
             ),
-            _gaussian_part(3, squash),
-            _gaussian_part(1, squash) if gripper else None,
+            _gaussian_part(3, squash, translation_low, translation_high),
+            _gaussian_part(1, squash, -1.0, 1.0) if gripper else None,
         )
 
 
@@ -387,13 +403,22 @@ class GPPPoseHead(PoseHead):
     Args:
         squash: tanh-squash every part (rotation 4-vector included) for SAC.
         gripper: include the gripper part (``False``: 14 params, 7-D actions).
+        translation_low, translation_high: the translation's box, as
+            :class:`BPPPoseHead`'s.
 
-    SAC target entropy: ``-4 - 3 - 1 = -8`` with a gripper (SB3's ``-d``).
+    SAC target entropy: ``-4 - 3 - 1 = -8`` with a gripper and the unit
+    translation box (SB3's ``-d``), plus ``sum log h`` for a box of half-ranges ``h``.
     """
 
-    def __init__(self, squash: bool = False, gripper: bool = True) -> None:
+    def __init__(
+        self,
+        squash: bool = False,
+        gripper: bool = True,
+        translation_low: Bounds = -1.0,
+        translation_high: Bounds = 1.0,
+    ) -> None:
         super().__init__(
             TanhGPPRotationHead() if squash else GPPRotationHead(),
-            _gaussian_part(3, squash),
-            _gaussian_part(1, squash) if gripper else None,
+            _gaussian_part(3, squash, translation_low, translation_high),
+            _gaussian_part(1, squash, -1.0, 1.0) if gripper else None,
         )

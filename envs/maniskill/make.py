@@ -13,8 +13,9 @@ from envs.maniskill.vulkan import VulkanUnavailableError, require_vulkan_device
 
 __all__ = ["DEFAULT_TARGETS_PER_EPISODE", "episode_steps", "make_pose_env", "maniskill_kwargs"]
 
-#: Episode length of next_best_pose mode (targets) when the config leaves it unset.
-DEFAULT_TARGETS_PER_EPISODE = 10
+#: Episode length of next_best_pose mode (targets) when the config leaves it unset: a few
+#: more than the scripted policy needs (ReachPose-v1 1, PickCube-v1 4), 10 elsewhere.
+DEFAULT_TARGETS_PER_EPISODE = {"ReachPose-v1": 5, "PickCube-v1": 8}
 
 
 def _accepts(task: str, argument: str) -> bool:
@@ -33,7 +34,7 @@ def episode_steps(task: str, action_mode: ActionMode, config: ManiSkillConfig) -
     if action_mode == "delta":
         steps = config.max_episode_steps or gym.spec(task).max_episode_steps
         return steps, steps
-    steps = config.max_episode_steps or DEFAULT_TARGETS_PER_EPISODE
+    steps = config.max_episode_steps or DEFAULT_TARGETS_PER_EPISODE.get(task, 10)
     return steps, steps * config.pose_action.hold_steps
 
 
@@ -87,4 +88,4 @@ def make_pose_env(
         if "vk::" in str(err):
             raise VulkanUnavailableError(f"{task}: {err}") from err
         raise RuntimeError(f"creating ManiSkill task {task!r} failed: {err}") from err
-    return PoseActionEnv(env, task, action_mode, config.pose_action, steps, seed)
+    return PoseActionEnv(env, task, action_mode, config, steps, seed)

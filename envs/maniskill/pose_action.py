@@ -20,6 +20,15 @@ Common to both modes:
   (target -0.01 m, which squeezes), +1 open (0.04 m per finger).
 - NaN, inf, a zero-norm quaternion or a wrong shape raise ``ValueError``
   before anything reaches the controller or the physics.
+- **Reward and episode end** (``ManiSkillConfig.episode_end``). With
+  ``"success"`` (the default) an episode ends on the task's success (or
+  failure) and every reward is shifted by ``reward_offset = -1``: ManiSkill's
+  normalized dense reward lies in ``[0, 1]`` and is 1 on success, so the
+  shifted one lies in ``[-1, 0]`` and each step before success costs; lingering
+  near the goal never pays more than reaching it. With ``"time_limit"``
+  episodes run to ``max_episode_steps`` and ``terminated`` is always False
+  (ManiSkill's baselines' convention); ``info["success"]`` still says how the
+  last step stands.
 
 ``delta`` (on ManiSkill's ``pd_ee_delta_pose``, one control step per call):
 
@@ -27,13 +36,13 @@ Common to both modes:
   ``t * 0.1`` m along the base axes; the resulting position is then clipped
   to the workspace box, so the TCP is never sent outside it.
 - the quaternion, a rotation by ``theta`` in ``[0, pi]`` about unit ``n``
-  (base axes), is scaled to the controller's limit: the TCP target turns by
-  ``theta / pi * 0.099`` rad about ``n`` through the TCP, i.e.
-  ``R_target = exp(theta' [n]) R_tcp``. The identity quaternion means no
-  rotation. The 0.099 is 0.99 of the controller's 0.1 rad: the controller
-  clips the norm of an XYZ Euler-angle vector, which for a rotation of
-  0.1 rad is up to 1.0 % longer than the angle, and the margin keeps every
-  command exact.
+  (base axes), turns the TCP target by ``min(theta, 0.099)`` rad about ``n``
+  through the TCP, i.e. ``R_target = exp(theta' [n]) R_tcp``: small rotations
+  are sent exactly, so sending the remaining error rotation converges in
+  ``ceil(theta / 0.099)`` steps. The identity quaternion means no rotation.
+  The 0.099 is 0.99 of the controller's 0.1 rad: the controller clips the
+  norm of an XYZ Euler-angle vector, which for a rotation of 0.1 rad is up to
+  1.0 % longer than the angle, and the margin keeps every command exact.
 
   ManiSkill 3.0.1's controller reads rotation commands as XYZ Euler angles and
   scales them by its (negative) lower bound, which reverses their sign
@@ -42,25 +51,36 @@ Common to both modes:
   scaling function, so the realised rotation is the one described here with
   either sign convention.
 
-``next_best_pose`` (on ``pd_ee_pose``, the analogue of RLBench's
+``next_best_pose`` (on ManiSkill's ``pd_joint_pos``, the analogue of RLBench's
 EndEffectorPoseViaPlanning):
 
 - translation is the absolute TCP target position in the base frame (m),
   clipped to the workspace box; the quaternion is the absolute TCP target
   orientation in the base frame.
-- the target is solved by ManiSkill's IK once and held for up to
-  ``hold_steps`` control steps, ending early once the TCP is within
-  ``position_tolerance`` and ``rotation_tolerance_deg`` of it with every joint
-  slower than ``settle_speed``, or when the episode ends. ``step`` returns the
-  final observation and the summed reward; ``info["control_steps"]`` and
-  ``info["target_reached"]`` say how it went. If the IK finds no solution the
-  controller keeps the current joints.
+- the command is solved once by best-effort IK (:mod:`envs.maniskill.ik`):
+  the nearest solution within the joint limits, converged or not, so an
+  unreachable command still moves the arm towards it, as far along the
+  straight path to it as the arm can go, instead of holding it still.
+  ``info["ik_converged"]`` says whether the solution reaches the command
+  within ``position_tolerance`` and ``rotation_tolerance_deg``,
+  ``info["ik_fraction"]`` how far along that path it gets (1 when converged).
+- the joint targets are held until the joints settle (every joint slower
+  than ``settle_speed``: the arm has arrived, or something blocks it), for at
+  most ``hold_steps`` control steps in all, the last of them through
+  ManiSkill's ``step``. Only that last step
+  computes the observation, the reward and the task's success: the held
+  steps before it run the physics alone (ManiSkill's ``_step_action``), which
+  is most of what makes an action cheap.
+- ``step`` returns that last step's observation, reward and flags: the reward
+  of an action is the reward of the state it leaves, not a sum over the hold,
+  so holding still earns nothing extra. ``info["control_steps"]`` counts the
+  control steps, ``info["target_reached"]`` whether the TCP ended within the
+  tolerances of the command.
 
 Returned values follow gymnasium, unbatched: ``obs`` is ``(obs_dim,)``
 float32 (ManiSkill's flat state vector), ``reward`` a float, ``terminated``
-(ManiSkill: success, or failure where the task defines it) and ``truncated``
-bools, and ``info`` a dict of Python scalars and numpy arrays. Episodes are
-truncated after ``max_episode_steps`` calls of ``step``.
+and ``truncated`` bools, and ``info`` a dict of Python scalars and numpy
+arrays. Episodes are truncated after ``max_episode_steps`` calls of ``step``.
 
 Determinism: the constructor's ``seed`` (or ``reset(seed=...)``) fixes every
 later episode, and a freshly built env replays the same seed and actions bit
@@ -77,18 +97,21 @@ from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
+import sapien
 import torch
 
-from envs.maniskill.config import PoseActionConfig
+from envs.maniskill.config import ManiSkillConfig, PoseActionConfig
+from envs.maniskill.ik import BestEffortIK
 from envs.maniskill.layout import POSE_ACTION_DIM, POSE_ACTION_LAYOUT
 
 __all__ = [
+    "ARM_JOINTS",
     "CONTROL_MODES",
     "MAX_STEP_ROTATION_FRACTION",
     "ActionMode",
     "PoseActionEnv",
+    "clip_rotation",
     "quat_to_euler_xyz",
-    "scale_rotation",
     "unit_quaternion",
     "validate_pose_action",
 ]
@@ -96,10 +119,13 @@ __all__ = [
 ActionMode = Literal["delta", "next_best_pose"]
 
 #: The ManiSkill controller behind each action mode.
-CONTROL_MODES: dict[str, str] = {"delta": "pd_ee_delta_pose", "next_best_pose": "pd_ee_pose"}
+CONTROL_MODES: dict[str, str] = {"delta": "pd_ee_delta_pose", "next_best_pose": "pd_joint_pos"}
 
 #: Share of the controller's per-step rotation limit used (see the module doc).
 MAX_STEP_ROTATION_FRACTION = 0.99
+
+#: The Panda's arm joints, ahead of its two fingers in the active joint order.
+ARM_JOINTS = 7
 
 _MIN_QUATERNION_NORM = 1e-8
 _L = POSE_ACTION_LAYOUT
@@ -166,19 +192,22 @@ def quat_to_euler_xyz(q: tuple[float, float, float, float]) -> tuple[float, floa
     return (math.atan2(-r12, r22), b, math.atan2(-r01, r00))
 
 
-def scale_rotation(
+def clip_rotation(
     q: tuple[float, float, float, float], max_angle: float
 ) -> tuple[float, float, float, float]:
-    """The rotation about the same axis as unit ``q`` (``w >= 0``) by ``angle(q) / pi * max_angle``.
+    """The rotation about the same axis as unit ``q`` (``w >= 0``) by ``min(angle(q), max_angle)``.
 
-    ``angle(q) = 2 atan2(|v|, w)`` lies in ``[0, pi]`` for ``w >= 0``, so the
-    result turns by at most ``max_angle``.
+    ``angle(q) = 2 atan2(|v|, w)`` lies in ``[0, pi]`` for ``w >= 0``; a rotation
+    within ``max_angle`` comes back unchanged.
     """
     w, x, y, z = q
     s = math.sqrt(x * x + y * y + z * z)
     if s == 0.0:
         return (1.0, 0.0, 0.0, 0.0)
-    half = math.atan2(s, w) / math.pi * max_angle
+    half = math.atan2(s, w)
+    if 2.0 * half <= max_angle:
+        return q
+    half = 0.5 * max_angle
     k = math.sin(half) / s
     return (math.cos(half), x * k, y * k, z * k)
 
@@ -199,10 +228,12 @@ class PoseActionEnv(gym.Env):
 
     Args:
         env: the ManiSkill env from ``gym.make`` (CPU sim, ``num_envs == 1``,
-            control mode ``CONTROL_MODES[action_mode]``).
-        task: the task id, for error messages.
+            control mode ``CONTROL_MODES[action_mode]``, the reward mode of
+            ``config``).
+        task: the task id, for error messages and the task's workspace.
         action_mode: ``"delta"`` or ``"next_best_pose"``.
-        config: workspace box and next_best_pose holding rules.
+        config: the task settings; :attr:`config` keeps their ``pose_action``
+            part with the workspace resolved (:func:`resolve_workspace`).
         max_episode_steps: ``step`` calls per episode before ``truncated``.
         seed: seed of the first ``reset()`` that is not given one.
     """
@@ -214,10 +245,12 @@ class PoseActionEnv(gym.Env):
         env: gym.Env,
         task: str,
         action_mode: ActionMode,
-        config: PoseActionConfig,
+        config: ManiSkillConfig,
         max_episode_steps: int,
         seed: int | None = None,
     ) -> None:
+        from envs.maniskill.config import resolve_workspace
+
         if action_mode not in CONTROL_MODES:
             raise ValueError(
                 f"action_mode must be one of {sorted(CONTROL_MODES)}, got {action_mode!r}"
@@ -230,34 +263,47 @@ class PoseActionEnv(gym.Env):
                 f"{task}: action_mode {action_mode!r} needs control mode "
                 f"{CONTROL_MODES[action_mode]!r}, the env has {base.control_mode!r}"
             )
+        low, high = resolve_workspace(task, config)
         self.env = env
         self.task = task
         self.action_mode = action_mode
-        self.config = config
+        self.config: PoseActionConfig = config.pose_action.model_copy(
+            update={"workspace_low": low, "workspace_high": high}
+        )
+        self.reward_offset = config.reward_offset
+        self.ends_on_success = config.episode_end == "success"
         self.max_episode_steps = max_episode_steps
         self._pending_seed = seed
         self._steps = 0
 
-        arm = base.agent.controller.controllers["arm"]
         # Direct sapien handles: on the CPU sim these read poses and joint
         # velocities in microseconds, where ManiSkill's batched structs cost
         # tens of microseconds per query.
-        self._tcp_link = arm.ee_link._objs[0]
-        self._root_link = arm.root_link._objs[0]
         self._articulation = base.agent.robot._objs[0]
-        self._ws_low = tuple(config.workspace_low)
-        self._ws_high = tuple(config.workspace_high)
+        self._tcp_link = base.agent.tcp._objs[0]
+        self._root_link = self._articulation.root
+        self._ws_low, self._ws_high = tuple(low), tuple(high)
         if action_mode == "delta":
-            self._init_delta_gains(arm)
+            self._init_delta_gains(base.agent.controller.controllers["arm"])
+        else:
+            links = [link.name for link in self._articulation.get_links()]
+            self._ik = BestEffortIK(
+                self._articulation,
+                links.index(self._tcp_link.name),
+                ARM_JOINTS,
+                self.config.ik_iterations,
+                self.config.position_tolerance,
+                math.radians(self.config.rotation_tolerance_deg),
+            )
 
         self.observation_space = gym.spaces.Box(
             -np.inf, np.inf, shape=base.single_observation_space.shape, dtype=np.float32
         )
-        low = np.full(POSE_ACTION_DIM, -1.0, dtype=np.float32)
-        high = np.full(POSE_ACTION_DIM, 1.0, dtype=np.float32)
+        low_a = np.full(POSE_ACTION_DIM, -1.0, dtype=np.float32)
+        high_a = np.full(POSE_ACTION_DIM, 1.0, dtype=np.float32)
         if action_mode == "next_best_pose":
-            low[_L.translation], high[_L.translation] = config.workspace_low, config.workspace_high
-        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
+            low_a[_L.translation], high_a[_L.translation] = low, high
+        self.action_space = gym.spaces.Box(low_a, high_a, dtype=np.float32)
 
     def _init_delta_gains(self, arm: Any) -> None:
         """Read pd_ee_delta_pose's action scaling: translation affine, rotation linear."""
@@ -286,36 +332,58 @@ class PoseActionEnv(gym.Env):
         # Scalar maths on Python floats: numpy's per-call overhead on 3-vectors
         # would be most of the adapter's cost.
         values = a.tolist()
-        p_tcp, _ = self.tcp_pose_at_base()
+        p_tcp = (self._root_link.entity_pose.inv() * self._tcp_link.entity_pose).p.tolist()
         command = []
-        for i, p in enumerate(p_tcp.tolist()):
+        for i, p in enumerate(p_tcp):
             mid, half = self._pos_mid[i], self._pos_half[i]
             step = min(1.0, max(-1.0, values[i])) * half + mid
             target = min(self._ws_high[i], max(self._ws_low[i], p + step))
             command.append(min(1.0, max(-1.0, (target - p - mid) / half)))
-        rotation = scale_rotation(unit_quaternion(values[3:7]), self.max_step_rotation)
+        rotation = clip_rotation(unit_quaternion(values[3:7]), self.max_step_rotation)
         command.extend(e / self._rot_gain for e in quat_to_euler_xyz(rotation))
         command.append(min(1.0, max(-1.0, values[7])))
         return np.array(command, dtype=np.float32)
 
-    def _pose_command(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
-        position = np.clip(a[_L.translation], self.config.workspace_low, self.config.workspace_high)
+    def _pose_target(self, a: np.ndarray) -> tuple[np.ndarray, tuple, float]:
+        position = np.clip(a[_L.translation], self._ws_low, self._ws_high)
         q = unit_quaternion(a[_L.quaternion])
         gripper = min(1.0, max(-1.0, float(a[_L.gripper][0])))
-        command = np.array([*position, *quat_to_euler_xyz(q), gripper], dtype=np.float32)
-        return command, position, q
+        return position, q, gripper
+
+    def _settled(self) -> bool:
+        # Runs every held control step, so it reads sapien's array directly.
+        return float(np.abs(self._articulation.qvel).max()) <= self.config.settle_speed
 
     def _reached(self, position: np.ndarray, q: tuple[float, float, float, float]) -> bool:
-        # Runs every held control step, so it sticks to Python floats.
         cfg = self.config
-        pose = self._root_link.entity_pose.inv() * self._tcp_link.entity_pose
-        error = [a - b for a, b in zip(pose.p.tolist(), position.tolist(), strict=True)]
-        if math.sqrt(sum(e * e for e in error)) > cfg.position_tolerance:
+        p_tcp, q_tcp = self.tcp_pose_at_base()
+        if float(np.linalg.norm(p_tcp - position)) > cfg.position_tolerance:
             return False
-        dot = abs(sum(a * b for a, b in zip(q, pose.q.tolist(), strict=True)))
-        if 2.0 * math.acos(min(1.0, dot)) > math.radians(cfg.rotation_tolerance_deg):
-            return False
-        return float(np.abs(self._articulation.qvel).max()) <= cfg.settle_speed
+        dot = abs(sum(a * b for a, b in zip(q, q_tcp, strict=True)))
+        return 2.0 * math.acos(min(1.0, dot)) <= math.radians(cfg.rotation_tolerance_deg)
+
+    def _step_to_pose(self, a: np.ndarray) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        position, q, gripper = self._pose_target(a)
+        solution = self._ik.solve(sapien.Pose(p=position, q=q), self._articulation.qpos)
+        command = np.array([*solution.qpos[:ARM_JOINTS], gripper], dtype=np.float32)
+        base = self.env.unwrapped
+        control_steps = 0
+        step_action: np.ndarray | None = command
+        # Every held step but the last runs the physics only; see the module doc.
+        while control_steps < self.config.hold_steps - 1:
+            base._step_action(step_action)
+            base._elapsed_steps += 1
+            step_action = None
+            control_steps += 1
+            if self._settled():
+                break
+        obs, reward, terminated, truncated, info = self.env.step(step_action)
+        info = _scalar_info(info)
+        info["control_steps"] = control_steps + 1
+        info["ik_converged"] = solution.converged
+        info["ik_fraction"] = solution.fraction
+        info["target_reached"] = self._reached(position, q)
+        return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------- gymnasium API
 
@@ -339,30 +407,13 @@ class PoseActionEnv(gym.Env):
         a = validate_pose_action(action)
         if self.action_mode == "delta":
             obs, reward, terminated, truncated, info = self.env.step(self._delta_command(a))
-            total = float(reward[0])
             info = _scalar_info(info)
         else:
-            command, position, q = self._pose_command(a)
-            total, control_steps, reached = 0.0, 0, False
-            step_action: np.ndarray | None = command
-            while True:
-                # The IK runs once, on the first step; later steps pass None,
-                # which holds the joint targets it set.
-                obs, reward, terminated, truncated, info = self.env.step(step_action)
-                step_action = None
-                total += float(reward[0])
-                control_steps += 1
-                reached = self._reached(position, q)
-                if reached or bool(terminated) or bool(truncated):
-                    break
-                if control_steps >= self.config.hold_steps:
-                    break
-            info = _scalar_info(info)
-            info["control_steps"] = control_steps
-            info["target_reached"] = reached
+            obs, reward, terminated, truncated, info = self._step_to_pose(a)
         self._steps += 1
+        terminated = bool(terminated) and self.ends_on_success
         truncated = bool(truncated) or self._steps >= self.max_episode_steps
-        return obs[0].numpy(), total, bool(terminated), truncated, info
+        return obs[0].numpy(), float(reward[0]) + self.reward_offset, terminated, truncated, info
 
     def close(self) -> None:
         self.env.close()

@@ -11,16 +11,26 @@ gymnasium under the same id).
   ``[0, theta_max]``, ``p(theta) ∝ sin^2(theta / 2)``, drawn by inverting its
   CDF ``(theta - sin theta) / (theta_max - sin theta_max)``. With
   ``theta_max = 180`` deg that is uniform over SO(3). A target is kept only if
-  the Panda's IK (pinocchio, from the episode's start joints, the same solver
-  ``pd_ee_pose`` uses) reaches it; otherwise it is redrawn.
+  the Panda reaches it within its joint limits (the best-effort IK of
+  next_best_pose, :mod:`envs.maniskill.ik`, from the episode's start joints,
+  to 1 mm and 0.5 deg); otherwise it is redrawn.
 - **Marker.** A visual-only kinematic frame (x red, y green, z blue), hidden
   from observation cameras.
 - **Observation** (state): the agent's ``qpos`` (9) and ``qvel`` (9), then
   ``target_pose`` and ``tcp_pose``, each ``(x, y, z, w, qx, qy, qz)`` in the
-  base frame with ``w >= 0``: 32 numbers.
-- **Reward** (dense): ``-(|p - p*| + rotation_weight * 8 (1 - (q . q*)^2))``.
+  base frame with ``w >= 0``: 32 numbers; with ``relative_observation`` (the
+  default) also ``target_minus_tcp``: ``p* - p`` (3) and ``q* (x) q^-1``
+  (4, ``w >= 0``), 39 numbers in all.
+- **Reward.** With the pose error ``e = |p - p*| + rotation_weight * 8 (1 -
+  (q . q*)^2)`` (metres plus a weighted chordal distance): dense ``-e``,
+  normalized dense ``1 - tanh(reward_steepness * e)`` and 1 on success
+  (ManiSkill's shape, as PickCube-v1's reaching term), sparse the success.
 - **Success**: ``|p - p*| <= position_threshold`` and rotation angle
   ``<= rotation_threshold_deg``; ManiSkill then sets ``terminated``.
+
+The TCP pose is read from the SAPIEN links directly, once per evaluation and
+once per observation: ManiSkill's batched ``Pose`` maths cost more than the
+physics of a control step here.
 """
 
 from __future__ import annotations
@@ -39,8 +49,15 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
-from bpp.rotations import canonicalize, chordal_distance, geodesic_angle, quat_multiply
+from bpp.rotations import (
+    canonicalize,
+    chordal_distance,
+    geodesic_angle,
+    quat_conjugate,
+    quat_multiply,
+)
 from envs.maniskill.config import ReachPoseConfig
+from envs.maniskill.ik import BestEffortIK
 
 __all__ = ["ReachPoseEnv", "sample_cone_quaternion"]
 
@@ -49,6 +66,9 @@ GRIPPER_DOWN = (0.0, 1.0, 0.0, 0.0)
 _ROBOT_BASE = sapien.Pose(p=[-0.615, 0.0, 0.0])
 _TCP_LINK = "panda_hand_tcp"
 _ARM_JOINTS = 7
+#: How close the IK must come to a target for the sampler to keep it (m, rad).
+_REACHABLE_POSITION = 1e-3
+_REACHABLE_ROTATION = math.radians(0.5)
 _MARKER_LENGTH = 0.06
 _MARKER_WIDTH = 0.004
 
@@ -95,8 +115,7 @@ class ReachPoseEnv(BaseEnv):
     """
 
     SUPPORTED_ROBOTS: ClassVar[list[str]] = ["panda"]
-    # No normalized dense reward is defined, so dense comes first (ManiSkill's default).
-    SUPPORTED_REWARD_MODES = ("dense", "sparse", "none")
+    SUPPORTED_REWARD_MODES = ("normalized_dense", "dense", "sparse", "none")
     agent: Panda
 
     def __init__(
@@ -109,7 +128,7 @@ class ReachPoseEnv(BaseEnv):
     ) -> None:
         self.task_config = task_config if task_config is not None else ReachPoseConfig()
         self.robot_init_qpos_noise = robot_init_qpos_noise
-        self._ik_model: Any = None
+        self._ik: BestEffortIK | None = None
         self._target_p = torch.zeros(1, 3)
         self._target_q = torch.tensor([GRIPPER_DOWN])
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -147,37 +166,38 @@ class ReachPoseEnv(BaseEnv):
         self._hidden_objects.append(self.goal_marker)
 
     def _after_reconfigure(self, options: dict) -> None:
-        # The IK used for the reachability check: the articulation's own
-        # pinocchio model, so joint order and base frame match pd_ee_pose.
+        # The reachability check uses next_best_pose's own IK, on the
+        # articulation's pinocchio model: the same joints, limits and base frame.
         articulation = self.agent.robot._objs[0]
-        self._ik_model = articulation.create_pinocchio_model()
         # ManiSkill's link structs keep sapien's order, without the scene prefix.
         link_names = [link.name for link in self.agent.robot.links]
-        self._tcp_index = link_names.index(_TCP_LINK)
-        n_joints = len(articulation.get_active_joints())
-        self._arm_mask = np.arange(n_joints) < _ARM_JOINTS
+        self._ik = BestEffortIK(
+            articulation,
+            link_names.index(_TCP_LINK),
+            _ARM_JOINTS,
+            iterations=30,
+            position_tolerance=_REACHABLE_POSITION,
+            rotation_tolerance=_REACHABLE_ROTATION,
+        )
+        self._tcp_link = self.agent.tcp._objs[0]
+        self._root_link = articulation.root
 
     def _sample_target(self, rng: np.random.RandomState, qpos0: np.ndarray) -> np.ndarray:
         """A reachable target ``(x, y, z, w, qx, qy, qz)`` in the base frame."""
         cfg = self.task_config
         low, high = np.asarray(cfg.target_low), np.asarray(cfg.target_high)
         theta_max = math.radians(cfg.max_orientation_angle_deg)
+        assert self._ik is not None
         for _ in range(cfg.max_sampling_attempts):
             p = low + (high - low) * rng.uniform(size=3)
             q = sample_cone_quaternion(rng, GRIPPER_DOWN, theta_max)
-            _, success, _ = self._ik_model.compute_inverse_kinematics(
-                self._tcp_index,
-                sapien.Pose(p=p, q=q),
-                initial_qpos=qpos0,
-                active_qmask=self._arm_mask,
-                max_iterations=100,
-            )
-            if success:
+            if self._ik.reach(sapien.Pose(p=p, q=q), qpos0).converged:
                 return np.concatenate([p, q])
         raise RuntimeError(
-            f"ReachPose-v1: no IK-reachable target in {cfg.max_sampling_attempts} draws from "
-            f"the box {cfg.target_low}..{cfg.target_high} (m, base frame) with orientations "
-            f"within {cfg.max_orientation_angle_deg} deg of gripper-down"
+            f"ReachPose-v1: no target reachable within the joint limits in "
+            f"{cfg.max_sampling_attempts} draws from the box {cfg.target_low}..{cfg.target_high} "
+            f"(m, base frame) with orientations within {cfg.max_orientation_angle_deg} deg of "
+            "gripper-down"
         )
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict) -> None:
@@ -192,14 +212,16 @@ class ReachPoseEnv(BaseEnv):
             base = self.agent.robot.pose
             self.goal_marker.set_pose(base * Pose.create_from_pq(self._target_p, self._target_q))
 
-    def _tcp_pose_at_base(self) -> Pose:
-        return self.agent.robot.pose.inv() * self.agent.tcp.pose
+    def _tcp_pose_at_base(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """TCP position ``(1, 3)`` and quaternion ``(1, 4)`` in the base frame, float32."""
+        pose = self._root_link.entity_pose.inv() * self._tcp_link.entity_pose
+        return torch.from_numpy(pose.p)[None], torch.from_numpy(pose.q)[None]
 
     def evaluate(self) -> dict[str, torch.Tensor]:
-        tcp = self._tcp_pose_at_base()
-        position_error = torch.linalg.norm(tcp.p - self._target_p, dim=-1)
-        rotation_error = geodesic_angle(tcp.q, self._target_q)
-        chordal = chordal_distance(tcp.q, self._target_q)
+        p, q = self._tcp_pose_at_base()
+        position_error = torch.linalg.norm(p - self._target_p, dim=-1)
+        rotation_error = geodesic_angle(q, self._target_q)
+        chordal = chordal_distance(q, self._target_q)
         cfg = self.task_config
         success = (position_error <= cfg.position_threshold) & (
             rotation_error <= math.radians(cfg.rotation_threshold_deg)
@@ -212,12 +234,26 @@ class ReachPoseEnv(BaseEnv):
         }
 
     def _get_obs_extra(self, info: dict) -> dict[str, torch.Tensor]:
-        tcp = self._tcp_pose_at_base()
-        return {
+        p, q = self._tcp_pose_at_base()
+        extra = {
             "target_pose": torch.cat([self._target_p, canonicalize(self._target_q)], dim=-1),
-            "tcp_pose": torch.cat([tcp.p, canonicalize(tcp.q)], dim=-1),
+            "tcp_pose": torch.cat([p, canonicalize(q)], dim=-1),
         }
+        if self.task_config.relative_observation:
+            turn = canonicalize(quat_multiply(self._target_q, quat_conjugate(q)))
+            extra["target_minus_tcp"] = torch.cat([self._target_p - p, turn], dim=-1)
+        return extra
+
+    def _pose_error(self, info: dict) -> torch.Tensor:
+        weight = self.task_config.rotation_weight
+        return info["position_error"] + weight * info["chordal_error"]
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict) -> torch.Tensor:
-        weight = self.task_config.rotation_weight
-        return -(info["position_error"] + weight * info["chordal_error"])
+        return -self._pose_error(info)
+
+    def compute_normalized_dense_reward(
+        self, obs: Any, action: torch.Tensor, info: dict
+    ) -> torch.Tensor:
+        steepness = self.task_config.reward_steepness
+        reward = 1.0 - torch.tanh(steepness * self._pose_error(info))
+        return torch.where(info["success"], torch.ones_like(reward), reward)
