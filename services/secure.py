@@ -45,10 +45,12 @@ dashboard  subscribe to everything of the run, query ``weights/latest``; put not
 =========  ====================================================================
 
 Each role also holds a liveliness token under ``alive/<role>/`` and may watch
-``alive/**``. A subject is a username *and* a certificate common name, so a
-role needs both its password and its certificate. A role's message outside its
-rules is dropped by the router: an actor's forged weights never reach the
-other actors.
+``alive/**`` (subscribe and query): an actor must see the learner come and go, since
+without a learner it drops and counts its batches (``dropped/no_learner``).
+
+A subject is a username *and* a certificate common name, so a role needs both
+its password and its certificate. A role's message outside its rules is
+dropped by the router: an actor's forged weights never reach the other actors.
 """
 
 from __future__ import annotations
@@ -101,7 +103,9 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
         "declare_queryable": ((), ("weights/latest",)),
         "query": (("weights/latest",), ()),
         "reply": ((), ("weights/latest",)),
-        "liveliness_token": (("alive/actor/*",), ()),
+        "liveliness_token": (("alive/actor/*",), ("alive/**",)),
+        "declare_liveliness_subscriber": (("alive/**",), ()),
+        "liveliness_query": (("alive/**",), ()),
     },
     "dashboard": {
         "put": ((), ("**",)),

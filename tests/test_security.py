@@ -7,6 +7,7 @@ process on a free port; clients connect as the services do
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import stat
@@ -304,3 +305,98 @@ def test_secure_launch_trains(tmp_path, free_port):
     # The launch's dashboard joined with the dashboard's credentials, which the ACL lets listen.
     assert "[dashboard] " in proc.stdout and "dashboard: closed" in proc.stdout
     assert (tmp_path / "runs" / "secure-run" / "dashboard.rrd").stat().st_size > 0
+
+
+class _SecureMetrics:
+    """The latest metrics frame of each source of run ``run_id``, read over TLS as the
+    dashboard role of the secrets in ``files``."""
+
+    def __init__(self, endpoint: str, files: SecureFiles, run_id: str) -> None:
+        from services.wire import decode_metrics
+
+        self.latest: dict[str, dict[str, float]] = {}
+        self.session = open_zenoh(role_config(endpoint, files, "dashboard"), deadline_s=30)
+
+        def on_metrics(sample) -> None:
+            source = str(sample.key_expr).rsplit("/", 1)[1]
+            report = decode_metrics(sample.payload.to_bytes(), run_id, source=source)
+            self.latest[source] = dict(report.values)  # one writer: zenoh's callback thread
+
+        self.subscriber = self.session.declare_subscriber(f"bpp/{run_id}/metrics/*", on_metrics)
+
+    def get(self, source: str, key: str) -> float:
+        return self.latest.get(source, {}).get(key, 0.0)
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+        self.session.close()
+
+
+def test_secure_launch_actor_drops_and_counts_batches_while_the_learner_is_down(
+    tmp_path, free_port
+):
+    """Under the ACL an actor watches ``alive/**`` like every role: when the learner's session
+    goes (SIGSTOP: the router drops it at the end of its lease), the actor of a
+    ``bpp launch --secure`` says so, drops its batches and counts them in
+    ``dropped/no_learner``, and sends again once the learner is back."""
+    import re
+    import signal
+
+    from service_procs import write_config
+
+    run_id = "secure-no-learner"
+    path = write_config(
+        tmp_path / "c.json", run_id, tmp_path / "runs", total_steps=10_000_000,
+        dashboard={"record": False},
+    )  # fmt: skip
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    log_path = tmp_path / "launch.log"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+    args = ["launch", "--secure", "--actors", "1", "--config", str(path), "--router", endpoint]
+    with open(log_path, "w") as log:
+        launcher = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *args],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+    groups = [launcher.pid]  # the launcher's group, then each child's (logged with its pid)
+    watch = None
+
+    def log_text() -> str:
+        return log_path.read_text()
+
+    def until(predicate, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            assert launcher.poll() is None, f"launch exited:\n{log_text()[-4000:]}"
+            tail = log_text()[-4000:]
+            assert time.monotonic() < deadline, f"timed out waiting for {what}:\n{tail}"
+            time.sleep(0.1)
+
+    try:
+        until(lambda: "actor0: acting with weights" in log_text(), 150, "the actor to act")
+        pids = {m[0]: int(m[1]) for m in re.findall(r"started (\w+) \(pid (\d+)\)", log_text())}
+        groups += list(pids.values())
+        files = SecureFiles(tmp_path / "runs" / ".secure" / run_id)
+        watch = _SecureMetrics(f"tls/127.0.0.1:{free_port}", files, run_id)
+        until(lambda: "actor0" in watch.latest, 30, "the actor's metrics")
+        assert watch.get("actor0", "dropped/no_learner") == 0
+
+        os.killpg(pids["learner"], signal.SIGSTOP)  # hung: the router drops it after its lease
+        try:
+            until(lambda: "is gone; dropping batches" in log_text(), 60, "the actor to notice")
+            until(lambda: watch.get("actor0", "dropped/no_learner") > 0, 30, "counted drops")
+        finally:
+            os.killpg(pids["learner"], signal.SIGCONT)
+        until(lambda: "is back; sending again" in log_text(), 60, "the learner to be back")
+
+        os.kill(launcher.pid, signal.SIGTERM)
+        assert launcher.wait(60) == 0, log_text()[-4000:]
+        assert "stop requested; shutting down" in log_text()
+    finally:
+        if watch is not None:
+            watch.close()
+        for group in groups:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(group, signal.SIGKILL)
+        if launcher.poll() is None:
+            launcher.wait(10)
