@@ -14,6 +14,7 @@ arguments and ``_run_<name>`` runs it and returns the exit status.
 from __future__ import annotations
 
 import argparse
+import datetime
 import logging
 import math
 import os
@@ -358,6 +359,15 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _lifetime(text: str) -> datetime.timedelta:
+    from services.secure import parse_duration
+
+    try:
+        return parse_duration(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _add_launch(commands: argparse._SubParsersAction) -> None:
     from services.launch import DEFAULT_ROUTER
 
@@ -387,6 +397,14 @@ def _add_launch(commands: argparse._SubParsersAction) -> None:
         help="make a CA, certificates and passwords for the run and use them: TLS on the "
         "router's port, user/password authentication and access control (docs/security.md)",
     )
+    launch.add_argument(
+        "--cert-lifetime",
+        type=_lifetime,
+        default="30d",
+        metavar="LIFETIME",
+        help="with --secure: how long the run's certificates are valid, e.g. 30d, 12h, 90m "
+        "(default 30d); after that no process can (re)connect",
+    )
     _add_resume_arguments(launch)
 
 
@@ -405,6 +423,7 @@ def _run_launch(args: argparse.Namespace) -> int:
             resume=args.resume,
             overwrite=args.overwrite,
             secure=args.secure,
+            cert_lifetime=args.cert_lifetime,
         )
     except LaunchError as err:
         print(f"bpp: error: {err}", file=sys.stderr)

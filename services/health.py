@@ -15,21 +15,33 @@ Each check opens its own short Zenoh session, as the service's own config says
 - ``actor``: the actor's token ``bpp/<run>/alive/actor/<name>`` is present (an
   actor waiting for a learner is healthy);
 - ``router`` and ``dashboard``: the router check alone.
+
+In a secure run each check logs in with the role's own files (compose and
+Kubernetes give a container no other role's), the router's with its own
+certificate and password. When the session cannot open because a TLS
+certificate is out of date, the check says "certificate expired", naming the
+certificate and when (:mod:`services.certificates`), not "router not reached".
+A healthy check whose own certificate or CA expires within
+:data:`EXPIRY_WARNING` says so at the end of its line.
 """
 
 from __future__ import annotations
 
+import datetime
 import math
 import threading
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from services.config import RunConfig
+from services.certificates import CertificateError, client_certificates, utc_text
+from services.config import RunConfig, TransportConfig
 
-__all__ = ["ROLES", "HealthReport", "check_health"]
+__all__ = ["EXPIRY_WARNING", "ROLES", "HealthReport", "check_health"]
 
 ROLES = ("router", "learner", "actor", "dashboard")
 Role = Literal["router", "learner", "actor", "dashboard"]
+#: A healthy check names a certificate of its own that expires sooner than this.
+EXPIRY_WARNING = datetime.timedelta(days=7)
 
 
 @dataclass(frozen=True)
@@ -73,6 +85,22 @@ def _learner_heartbeat(
     return result[0] if result else None
 
 
+def _expiry_note(transport: TransportConfig) -> str:
+    """``"; certificate ... expires at ..."`` for the client's own certificates (its CA and
+    its own) that expire within :data:`EXPIRY_WARNING`, else empty."""
+    now = datetime.datetime.now(datetime.UTC)
+    soon = [
+        c
+        for c in client_certificates(transport, probe_router=False)
+        if c.not_after - now < EXPIRY_WARNING
+    ]
+    return "".join(
+        f"; {c.label} ({c.common_name}) expires at {utc_text(c.not_after)}, in "
+        f"{(c.not_after - now).total_seconds() / 86400:.1f} days: rotate it (docs/security.md)"
+        for c in soon
+    )
+
+
 def check_health(
     config: RunConfig, role: Role, actor: str | None = None, timeout_s: float = 10.0
 ) -> HealthReport:
@@ -91,8 +119,20 @@ def check_health(
     router = ", ".join(config.transport.connect) or "(peers)"
     try:
         session = open_zenoh(config.transport, deadline_s=timeout_s, log_every_s=math.inf)
+    except CertificateError as err:
+        return HealthReport(False, str(err))
     except ConnectionError as err:
         return HealthReport(False, f"router not reached: {err}")
+    report = _check(session, config, role, actor, timeout_s, router)
+    if not report.healthy:
+        return report
+    return HealthReport(True, report.detail + _expiry_note(config.transport))
+
+
+def _check(
+    session: Any, config: RunConfig, role: Role, actor: str | None, timeout_s: float, router: str
+) -> HealthReport:
+    """The role's check on an open ``session``, which it closes."""
     try:
         prefix = f"bpp/{config.run_id}/alive"
         if role == "learner":

@@ -41,6 +41,7 @@ name; each child's pid is logged when it starts.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import errno
 import json
 import math
@@ -59,7 +60,7 @@ from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 from tqdm import tqdm
 
-from services.secure import SecureFiles, write_secrets
+from services.secure import DEFAULT_LIFETIME, SecureFiles, write_secrets
 
 if TYPE_CHECKING:  # the launcher itself needs no torch
     from services.config import RunConfig
@@ -759,12 +760,14 @@ def launch(
     resume: bool = False,
     overwrite: bool = False,
     secure: bool = False,
+    cert_lifetime: datetime.timedelta = DEFAULT_LIFETIME,
 ) -> LaunchResult:
     """Run ``config`` as a router, a learner and ``actors`` actors; see :class:`Launcher`.
 
     ``secure``: first make a new CA, router certificate, passwords and access control for
-    the run in :func:`secure_directory` (:func:`services.secure.write_secrets`), and run
-    every link over TLS with them (see :func:`build_specs`).
+    the run in :func:`secure_directory` (:func:`services.secure.write_secrets`), with
+    certificates valid for ``cert_lifetime``, and run every link over TLS with them (see
+    :func:`build_specs`).
 
     ``config`` is the config the children will load from ``config_path`` and
     ``overrides`` (the same environment too); it supplies the restart policy
@@ -781,7 +784,7 @@ def launch(
     if secure:
         host, _ = parse_endpoint(router)
         hosts = list(dict.fromkeys((host, "localhost", "127.0.0.1")))
-        files = write_secrets(secure_directory(config), config.run_id, hosts)
+        files = write_secrets(secure_directory(config), config.run_id, hosts, cert_lifetime)
     dashboard = None
     if config.dashboard.record:
         recording = _prepare_recording(config.run_dir, resume, overwrite)

@@ -1,25 +1,38 @@
 """A run's Zenoh security: a CA and TLS certificates, passwords, and the router's access control.
 
-:func:`write_secrets` writes, into one directory (mode 0700, every file 0600)::
+:func:`write_secrets` writes a new set of files (directories mode 0700, every
+file 0600). The identities are the router and the roles :data:`ROLES`
+(learner, actor, dashboard)::
 
     ca.pem                     the run's CA certificate (every party trusts only it)
     router.pem, router.key     the router's TLS certificate (signed by the CA) and key
     <role>.pem, <role>.key     each role's client certificate (common name: the role) and key
-    users.txt                  the router's user:password dictionary, one line per role
-    <role>.credentials         each role's own "user:password" line
+    users.txt                  the router's user:password dictionary, one line per identity
+    <identity>.credentials     each identity's own "user:password" line
     router.json5               the router's Zenoh config: TLS listener, mTLS, usrpwd, ACL
     <role>.json5               a client's Zenoh config: TLS trusting ``ca.pem``, its certificate
+    router-client.json5        the same for the router's own healthcheck, with its certificate
 
-for the roles :data:`ROLES` (learner, actor, dashboard). The CA's own key is
-not kept: nothing signs after the files are made, so a leaked directory cannot
-mint more certificates.
+either all in one directory (``bpp launch --secure``: every process runs as one
+user on one host), or with ``per_role`` one subdirectory per identity
+(``router/``, ``learner/``, ``actor/``, ``dashboard/``) holding only that
+identity's files and ``ca.pem`` (:func:`identity_files`), for containers: each
+gets its own directory and cannot read another role's key or password. The
+CA's own key is not kept: nothing signs after the files are made, so a leaked
+directory cannot mint more certificates. Every certificate is valid from five
+minutes before it is made for ``lifetime`` (default 30 days); after that no
+session can open with it, and :mod:`services.certificates` says so when one
+fails. :func:`renewal_reason` tells whether a set on disk needs replacing.
 
 A service of role ``r`` connects to the router's ``tls/HOST:PORT`` endpoint
 with ``transport.zenoh_config = r.json5`` and ``transport.credentials_file =
 r.credentials``: :func:`services.transport.zenoh_config` reads the user and
 password into the session's config, so no config file holds a password. The
 router refuses a client without a certificate of the run's CA (mutual TLS),
-without credentials, or with a wrong password.
+without credentials, or with a wrong password. The router's own identity
+(``router-client.json5``, ``router.credentials``) only logs in, for ``bpp
+health --role router``: no rule names it, so the access control denies it
+everything.
 
 **Access control** (:func:`access_control`) runs in the router with
 ``default_permission: "deny"``; each role's subject is its username and its
@@ -38,7 +51,7 @@ What each role may do (``<run>`` is the run id, ``*`` for any run) is
 =========  ====================================================================
 learner    put weights, ``acks/learner``, ``metrics/learner``, ``probe/learner``;
            answer queries on ``weights/latest``; subscribe to transitions,
-           episodes, eval
+           episodes, eval, and its own ``metrics/learner`` (its healthcheck)
 actor      put transitions, episodes, eval, ``metrics/actor*``; subscribe to
            weights and acks; query ``weights/latest``
 dashboard  subscribe to everything of the run, query ``weights/latest``; put nothing
@@ -60,6 +73,7 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 import secrets
 import sys
 from collections.abc import Sequence
@@ -68,12 +82,17 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "DEFAULT_LIFETIME",
+    "IDENTITIES",
     "ROLES",
     "ROLE_RULES",
     "SecureFiles",
     "access_control",
     "client_config",
+    "identity_files",
     "main",
+    "parse_duration",
+    "renewal_reason",
     "router_config",
     "write_configs",
     "write_secrets",
@@ -81,14 +100,20 @@ __all__ = [
 
 #: The roles that hold credentials; each is a Zenoh username and an ACL subject.
 ROLES = ("learner", "actor", "dashboard")
+#: Everyone with a certificate and a password: the router (which logs in only for its own
+#: healthcheck, and may do nothing else) and the roles.
+IDENTITIES = ("router", *ROLES)
+#: How long certificates are valid unless told otherwise.
+DEFAULT_LIFETIME = datetime.timedelta(days=30)
 
 #: Per role, per ACL message kind, ``(ingress keys, egress keys)`` below ``bpp/<run>/``.
 #: Ingress: what the role may send into the router; egress: what the router may deliver to it.
 ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "learner": {
         "put": (("weights", "acks/learner", "metrics/learner", "probe/learner"),
-                ("transitions/*", "episodes/*", "eval/*")),
-        "declare_subscriber": (("transitions/*", "episodes/*", "eval/*"), ("**",)),
+                ("transitions/*", "episodes/*", "eval/*", "metrics/learner")),
+        "declare_subscriber": (("transitions/*", "episodes/*", "eval/*", "metrics/learner"),
+                               ("**",)),
         "declare_queryable": (("weights/latest",), ()),
         "query": ((), ("weights/latest",)),
         "reply": (("weights/latest",), ()),
@@ -121,6 +146,21 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
 
 _FILE_MODE = 0o600
 _DIR_MODE = 0o700
+#: Valid from this long before they are made: the clocks of a run's hosts need not agree.
+_CLOCK_SLACK = datetime.timedelta(minutes=5)
+_UNITS = {"d": 86400, "h": 3600, "m": 60, "s": 1}
+
+
+def parse_duration(text: str) -> datetime.timedelta:
+    """``"30d"``, ``"12h"``, ``"90m"``, ``"45s"`` (or a bare number of days) as a timedelta;
+    ValueError unless it is positive."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([dhms]?)\s*", text)
+    if match is None:
+        raise ValueError(f"a lifetime looks like 30d, 12h, 90m or 45s, got {text!r}")
+    seconds = float(match.group(1)) * _UNITS[match.group(2) or "d"]
+    if seconds <= 0:
+        raise ValueError(f"a certificate lifetime must be positive, got {text!r}")
+    return datetime.timedelta(seconds=seconds)
 
 
 def access_control(run_id: str = "*") -> dict[str, Any]:
@@ -174,48 +214,81 @@ def router_config(directory: Path | str, run_id: str = "*") -> dict[str, Any]:
     }
 
 
-def client_config(role: str, directory: Path | str) -> dict[str, Any]:
-    """The Zenoh config of a ``role`` client: TLS that trusts only ``directory/ca.pem``, with
-    the role's certificate (credentials come from ``transport.credentials_file``)."""
-    _check_role(role)
+def client_config(identity: str, directory: Path | str) -> dict[str, Any]:
+    """The Zenoh config of a client ``identity`` (a role, or ``router`` for its healthcheck):
+    TLS that trusts only ``directory/ca.pem``, with the identity's certificate (credentials
+    come from ``transport.credentials_file``)."""
+    _check_identity(identity)
     d = Path(directory)
     tls = {
         "root_ca_certificate": str(d / "ca.pem"),
-        "connect_certificate": str(d / f"{role}.pem"),
-        "connect_private_key": str(d / f"{role}.key"),
+        "connect_certificate": str(d / f"{identity}.pem"),
+        "connect_private_key": str(d / f"{identity}.key"),
         "enable_mtls": True,
     }
     return {"transport": {"link": {"tls": tls}}}
 
 
-def _check_role(role: str) -> None:
-    if role not in ROLES:
-        raise ValueError(f"unknown role {role!r}; roles: {', '.join(ROLES)}")
+def _check_identity(identity: str) -> None:
+    if identity not in IDENTITIES:
+        raise ValueError(f"unknown role {identity!r}; roles: {', '.join(IDENTITIES)}")
+
+
+def _client_config_name(identity: str) -> str:
+    return "router-client.json5" if identity == "router" else f"{identity}.json5"
+
+
+def identity_files(identity: str) -> tuple[str, ...]:
+    """The files ``identity`` needs, and in a per-role set holds: ``ca.pem``, its certificate,
+    key, credentials and Zenoh client config; the router also its dictionary and its own
+    config."""
+    _check_identity(identity)
+    own = ("ca.pem", f"{identity}.pem", f"{identity}.key", f"{identity}.credentials")
+    if identity == "router":
+        return (*own, "users.txt", "router.json5", "router-client.json5")
+    return (*own, f"{identity}.json5")
 
 
 @dataclass(frozen=True)
 class SecureFiles:
-    """The files :func:`write_secrets` made (see the module docstring)."""
+    """The files :func:`write_secrets` made (see the module docstring): in ``directory``, or
+    with ``per_role`` in ``directory/<identity>/``."""
 
     directory: Path
+    per_role: bool = False
+
+    def identity_directory(self, identity: str) -> Path:
+        """Where ``identity``'s files are."""
+        _check_identity(identity)
+        return self.directory / identity if self.per_role else self.directory
+
+    def _path(self, identity: str, name: str) -> Path:
+        return self.identity_directory(identity) / name
 
     @property
     def ca(self) -> Path:
-        return self.directory / "ca.pem"
+        return self._path("router", "ca.pem")
 
     @property
     def router_config(self) -> Path:
-        return self.directory / "router.json5"
+        return self._path("router", "router.json5")
 
-    def client_config(self, role: str) -> Path:
-        """The Zenoh config file of a ``role`` client."""
-        _check_role(role)
-        return self.directory / f"{role}.json5"
+    def certificate(self, identity: str) -> Path:
+        """``identity``'s TLS certificate (PEM)."""
+        return self._path(identity, f"{identity}.pem")
 
-    def credentials_file(self, role: str) -> Path:
-        """The file holding ``role``'s ``user:password`` line."""
-        _check_role(role)
-        return self.directory / f"{role}.credentials"
+    def client_config(self, identity: str) -> Path:
+        """The Zenoh config file of an ``identity`` client."""
+        return self._path(identity, _client_config_name(identity))
+
+    def credentials_file(self, identity: str) -> Path:
+        """The file holding ``identity``'s ``user:password`` line."""
+        return self._path(identity, f"{identity}.credentials")
+
+    def paths(self) -> list[Path]:
+        """Every file of the set."""
+        names = {(i, n) for i in IDENTITIES for n in identity_files(i)}
+        return sorted({self._path(i, n) for i, n in names})
 
 
 def _write(path: Path, data: bytes, mode: int = _FILE_MODE) -> None:
@@ -227,7 +300,9 @@ def _write(path: Path, data: bytes, mode: int = _FILE_MODE) -> None:
         f.write(data)
 
 
-def _certificates(hosts: Sequence[str], days: int) -> dict[str, tuple[bytes, bytes | None]]:
+def _certificates(
+    hosts: Sequence[str], lifetime: datetime.timedelta
+) -> dict[str, tuple[bytes, bytes | None]]:
     """PEM ``{name: (certificate, key)}``: the CA (no key kept), the router for ``hosts``, and
     one client certificate per role (common name: the role)."""
     from cryptography import x509
@@ -236,8 +311,7 @@ def _certificates(hosts: Sequence[str], days: int) -> dict[str, tuple[bytes, byt
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     now = datetime.datetime.now(datetime.UTC)
-    # A few minutes back: clocks of the hosts in a run need not agree to the second.
-    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
+    start, end = now - _CLOCK_SLACK, now + lifetime
     pem = serialization.Encoding.PEM
     signs_certificates = x509.KeyUsage(
         digital_signature=True, content_commitment=False, key_encipherment=False,
@@ -260,7 +334,7 @@ def _certificates(hosts: Sequence[str], days: int) -> dict[str, tuple[bytes, byt
     )
     out: dict[str, tuple[bytes, bytes | None]] = {"ca": (ca.public_bytes(pem), None)}
 
-    def leaf(name: str, usage: x509.ObjectIdentifier, sans: list[x509.GeneralName]) -> None:
+    def leaf(name: str, usages: list[x509.ObjectIdentifier], sans: list[x509.GeneralName]) -> None:
         key = ec.generate_private_key(ec.SECP256R1())
         builder = (
             x509.CertificateBuilder()
@@ -271,7 +345,7 @@ def _certificates(hosts: Sequence[str], days: int) -> dict[str, tuple[bytes, byt
             .not_valid_before(start)
             .not_valid_after(end)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+            .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
         )
         if sans:
             builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
@@ -286,43 +360,74 @@ def _certificates(hosts: Sequence[str], days: int) -> dict[str, tuple[bytes, byt
             names.append(x509.IPAddress(ipaddress.ip_address(host)))
         except ValueError:
             names.append(x509.DNSName(host))
-    leaf("router", ExtendedKeyUsageOID.SERVER_AUTH, names)
+    # The router's certificate also authenticates it as a client, for its own healthcheck.
+    leaf("router", [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH], names)
     for role in ROLES:
-        leaf(role, ExtendedKeyUsageOID.CLIENT_AUTH, [])
+        leaf(role, [ExtendedKeyUsageOID.CLIENT_AUTH], [])
     return out
+
+
+def _make_directory(path: Path) -> None:
+    path.mkdir(mode=_DIR_MODE, parents=True, exist_ok=True)
+    path.chmod(_DIR_MODE)
 
 
 def write_secrets(
     directory: Path | str,
     run_id: str = "*",
     hosts: Sequence[str] = ("localhost", "127.0.0.1"),
-    days: int = 30,
+    lifetime: datetime.timedelta = DEFAULT_LIFETIME,
     config_directory: Path | str | None = None,
+    per_role: bool = False,
 ) -> SecureFiles:
-    """Make a new CA, the router's certificate for ``hosts``, a password per role, and the
-    Zenoh configs of :func:`router_config` and :func:`client_config`, in ``directory``.
+    """Make a new CA, the router's certificate for ``hosts``, a password per identity, and the
+    Zenoh configs of :func:`router_config` and :func:`client_config`, in ``directory`` (with
+    ``per_role``, in ``directory/<identity>/``, each holding :func:`identity_files`).
 
-    Every file is new (earlier ones are replaced) and has mode 0600; ``directory``
-    is made with mode 0700. The configs name the files by ``config_directory``
-    (default ``directory``): where a container mounts them, e.g. ``/run/secrets/bpp``.
+    Every certificate is valid for ``lifetime`` from now. Every file is new (earlier ones
+    are replaced) and has mode 0600; the directories are made with mode 0700. The configs
+    name the files by ``config_directory`` (default the directory holding them): where a
+    container mounts them, e.g. ``/run/secrets/bpp``.
     """
     if not hosts:
         raise ValueError("the router's certificate needs at least one host name or address")
-    if days < 1:
-        raise ValueError(f"certificates must be valid for at least 1 day, got {days}")
-    d = Path(directory)
-    d.mkdir(mode=_DIR_MODE, parents=True, exist_ok=True)
-    d.chmod(_DIR_MODE)
-    for name, (cert, key) in _certificates(hosts, days).items():
-        _write(d / f"{name}.pem", cert)
+    if lifetime <= datetime.timedelta(0):
+        raise ValueError(f"a certificate lifetime must be positive, got {lifetime}")
+    files = SecureFiles(Path(directory), per_role)
+    _make_directory(files.directory)
+    contents: dict[str, bytes] = {}
+    for name, (cert, key) in _certificates(hosts, lifetime).items():
+        contents[f"{name}.pem"] = cert
         if key is not None:
-            _write(d / f"{name}.key", key)
-    lines = {role: f"{role}:{secrets.token_urlsafe(24)}\n" for role in ROLES}
-    _write(d / "users.txt", "".join(lines.values()).encode())
-    for role, line in lines.items():
-        _write(d / f"{role}.credentials", line.encode())
-    write_configs(d, run_id, config_directory, mode=_FILE_MODE)
-    return SecureFiles(d)
+            contents[f"{name}.key"] = key
+    lines = {who: f"{who}:{secrets.token_urlsafe(24)}\n" for who in IDENTITIES}
+    contents["users.txt"] = "".join(lines.values()).encode()
+    for who, line in lines.items():
+        contents[f"{who}.credentials"] = line.encode()
+    for identity in IDENTITIES:
+        where = files.identity_directory(identity)
+        _make_directory(where)
+        configs = _configs(config_directory or where, run_id)
+        for name in identity_files(identity):
+            if name.endswith(".json5"):
+                _write(where / name, configs[name])
+            else:
+                _write(where / name, contents[name])
+    return files
+
+
+def _configs(where: Path | str, run_id: str) -> dict[str, bytes]:
+    """The text of ``router.json5`` and each client config, naming the files in ``where``."""
+    configs = {"router.json5": router_config(where, run_id)}
+    configs.update({_client_config_name(i): client_config(i, where) for i in IDENTITIES})
+    out = {}
+    for name, content in configs.items():
+        what = name.removesuffix(".json5").replace("-client", " as a client (its healthcheck)")
+        comment = (
+            f"// The Zenoh config of bpp's {what}, made by services/secure.py (docs/security.md)"
+        )
+        out[name] = f"{comment}\n{json.dumps(content, indent=2)}\n".encode()
+    return out
 
 
 def write_configs(
@@ -331,18 +436,44 @@ def write_configs(
     config_directory: Path | str | None = None,
     mode: int = 0o644,
 ) -> None:
-    """Write ``router.json5`` and ``<role>.json5`` (no secrets in them) into ``directory``,
-    naming the certificates and the dictionary by ``config_directory`` (default ``directory``)."""
+    """Write ``router.json5``, ``router-client.json5`` and ``<role>.json5`` (no secrets in
+    them) into ``directory``, naming the certificates and the dictionary by
+    ``config_directory`` (default ``directory``)."""
     d = Path(directory)
-    where = d if config_directory is None else Path(config_directory)
-    configs = {"router": router_config(where, run_id)}
-    configs.update({role: client_config(role, where) for role in ROLES})
-    for name, content in configs.items():
-        comment = (
-            f"// The Zenoh config of bpp's {name}, made by services/secure.py (docs/security.md)"
-        )
-        text = f"{comment}\n{json.dumps(content, indent=2)}\n"
-        _write(d / f"{name}.json5", text.encode(), mode)
+    for name, text in _configs(d if config_directory is None else config_directory, run_id).items():
+        _write(d / name, text, mode)
+
+
+def renewal_reason(
+    files: SecureFiles, within: datetime.timedelta, now: datetime.datetime | None = None
+) -> str | None:
+    """Why the set ``files`` must be made anew: a file is missing, or a certificate is not
+    valid for ``within`` more; None if it can stay."""
+    from services.certificates import read_certificates, utc_text
+
+    now = now or datetime.datetime.now(datetime.UTC)
+    missing = [p for p in files.paths() if not p.is_file()]
+    if missing:
+        return f"{len(missing)} of its files are missing ({missing[0]}, ...)"
+    certificates = [files.ca, *(files.certificate(i) for i in IDENTITIES)]
+    for path in certificates:
+        read = read_certificates(path, str(path))
+        if not read:
+            return f"{path} holds no certificate"
+        for cert in read:
+            if cert.not_before > now:
+                return f"{path} is not valid before {utc_text(cert.not_before)}"
+            if cert.not_after - now < within:
+                return f"{path} expires at {utc_text(cert.not_after)}"
+    return None
+
+
+def _valid_until(files: SecureFiles) -> str:
+    """When the first certificate of ``files`` expires, as text."""
+    from services.certificates import read_certificates, utc_text
+
+    paths = [files.ca, *(files.certificate(i) for i in IDENTITIES)]
+    return utc_text(min(c.not_after for p in paths for c in read_certificates(p, str(p))))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -362,7 +493,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="a name or address clients reach the router by (repeatable; default localhost "
         "and 127.0.0.1)",
     )
-    parser.add_argument("--days", type=int, default=30, help="certificate lifetime (default 30)")
+    parser.add_argument(
+        "--lifetime",
+        default="30d",
+        help="how long the certificates are valid: 30d, 12h, 90m or 45s (default 30d)",
+    )
+    parser.add_argument(
+        "--per-role",
+        action="store_true",
+        help="one subdirectory per identity (router, learner, actor, dashboard) holding only "
+        "its own files, for one container or Secret each",
+    )
+    parser.add_argument(
+        "--renew-before",
+        default=None,
+        metavar="LIFETIME",
+        help="keep a complete set already in the directory whose certificates are all valid "
+        "for longer than this (e.g. 7d); else make a new one. Default: always a new one",
+    )
     parser.add_argument(
         "--configs-only",
         action="store_true",
@@ -372,8 +520,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--mount",
         default=None,
-        help="the directory's path where the services read it (e.g. /run/secrets/bpp in a "
-        "container); default the directory itself",
+        help="the path where the services read their files (e.g. /run/secrets/bpp in a "
+        "container); default the directory that holds them",
     )
     args = parser.parse_args(argv)
     if args.configs_only:
@@ -382,17 +530,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"wrote the Zenoh configs to {args.directory}")
         return 0
     try:
+        lifetime = parse_duration(args.lifetime)
+        renew = None if args.renew_before is None else parse_duration(args.renew_before)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    existing = SecureFiles(args.directory, args.per_role)
+    if renew is not None:
+        reason = renewal_reason(existing, renew)
+        if reason is None:
+            print(f"kept the secrets in {args.directory}, valid until {_valid_until(existing)}")
+            return 0
+        print(f"making new secrets in {args.directory}: {reason}")
+    try:
         files = write_secrets(
             args.directory,
             args.run_id,
             args.hosts or ("localhost", "127.0.0.1"),
-            args.days,
+            lifetime,
             args.mount,
+            per_role=args.per_role,
         )
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"wrote the CA, router certificate, passwords and Zenoh configs to {files.directory}")
+    print(
+        f"wrote the CA, router certificate, passwords and Zenoh configs to {files.directory}, "
+        f"valid until {_valid_until(files)}"
+    )
     return 0
 
 

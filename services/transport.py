@@ -44,6 +44,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from services.certificates import certificate_error
 from services.config import TransportConfig
 
 __all__ = [
@@ -282,8 +283,11 @@ def open_zenoh(
 
     Logs "waiting for the router at <endpoint>" every ``log_every_s``. Gives
     up (ConnectionError) after ``deadline_s`` seconds (None: keep trying) or
-    once ``stop`` is set. A config Zenoh refuses (``zenoh.ZError``) or a bad
-    ``credentials_file`` (ValueError) raises at once.
+    once ``stop`` is set. When a TLS certificate on the way is out of date, the
+    log line and the error (:class:`services.certificates.CertificateError`)
+    say "certificate expired" instead, naming which one and when. A config
+    Zenoh refuses (``zenoh.ZError``) or a bad ``credentials_file``
+    (ValueError) raises at once.
     """
     import zenoh
 
@@ -297,12 +301,14 @@ def open_zenoh(
             return zenoh.open(zenoh_config(config))
         except zenoh.ZError as err:
             waited = time.monotonic() - start
+            # Zenoh reports an expired certificate as a missing router: look for one.
             if deadline_s is not None and waited >= deadline_s:
-                raise ConnectionError(
+                raise certificate_error(config) or ConnectionError(
                     f"no Zenoh router at {', '.join(config.connect)} after {waited:.0f} s: {err}"
                 ) from None
             if waited - last_log >= log_every_s:
-                _log.warning("waiting for the router at %s", ", ".join(config.connect))
+                waiting = f"waiting for the router at {', '.join(config.connect)}"
+                _log.warning("%s", certificate_error(config) or waiting)
                 last_log = waited
         if stop is not None and stop.wait(delay):
             raise ConnectionError("stopped while waiting for the router")

@@ -22,7 +22,14 @@ zenoh = pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 x509 = pytest.importorskip("cryptography.x509", reason="cryptography is not installed")
 
 from services.config import TransportConfig  # noqa: E402
-from services.secure import ROLES, SecureFiles, write_configs, write_secrets  # noqa: E402
+from services.secure import (  # noqa: E402
+    IDENTITIES,
+    ROLES,
+    SecureFiles,
+    identity_files,
+    write_configs,
+    write_secrets,
+)
 from services.transport import ZenohTransport, open_zenoh, read_credentials  # noqa: E402
 from services.transport import zenoh_config as make_zenoh_config  # noqa: E402
 
@@ -73,9 +80,11 @@ def test_secrets_are_private_and_the_certificates_chain_to_the_run_ca(files, str
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     names = sorted(p.name for p in d.iterdir())
     assert names == sorted(
-        ["ca.pem", "router.pem", "router.key", "users.txt", "router.json5"]
-        + [f"{r}.{ext}" for r in ROLES for ext in ("pem", "key", "credentials", "json5")]
+        ["ca.pem", "users.txt", "router.json5", "router-client.json5"]
+        + [f"{r}.{ext}" for r in IDENTITIES for ext in ("pem", "key", "credentials")]
+        + [f"{r}.json5" for r in ROLES]
     )
+    assert sorted(p.name for p in files.paths()) == names
     for p in d.iterdir():
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p.name
     ca = x509.load_pem_x509_certificate(files.ca.read_bytes())
@@ -91,15 +100,16 @@ def test_secrets_are_private_and_the_certificates_chain_to_the_run_ca(files, str
     sans = router_cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "localhost" in sans.get_values_for_type(x509.DNSName)
     assert [str(a) for a in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
-    # One user:password line per role; the router's dictionary holds them all; no config does.
-    lines = [files.credentials_file(r).read_text().strip() for r in ROLES]
-    assert [read_credentials(files.credentials_file(r))[0] for r in ROLES] == list(ROLES)
+    # One user:password line per identity (the roles and the router's own login); the router's
+    # dictionary holds them all; no config does.
+    lines = [files.credentials_file(r).read_text().strip() for r in IDENTITIES]
+    assert [read_credentials(files.credentials_file(r))[0] for r in IDENTITIES] == list(IDENTITIES)
     assert (d / "users.txt").read_text().split() == lines
     passwords = [line.partition(":")[2] for line in lines]
-    assert len(set(passwords)) == len(ROLES) and min(len(p) for p in passwords) >= 24
-    other = [stranger_files.credentials_file(r).read_text() for r in ROLES]
+    assert len(set(passwords)) == len(IDENTITIES) and min(len(p) for p in passwords) >= 24
+    other = [stranger_files.credentials_file(r).read_text() for r in IDENTITIES]
     assert not set(lines) & {o.strip() for o in other}
-    for config in (files.router_config, *(files.client_config(r) for r in ROLES)):
+    for config in (files.router_config, *(files.client_config(r) for r in IDENTITIES)):
         text = config.read_text()
         assert not any(p in text for p in passwords)
         zenoh.Config.from_file(str(config))  # zenoh reads it
@@ -143,10 +153,11 @@ def test_the_command_line_writes_secrets_or_configs_only(tmp_path, capsys):
     assert sans.get_values_for_type(x509.DNSName) == ["router"]
     assert main([str(tmp_path / "c"), "--configs-only"]) == 0
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == sorted(
-        f"{n}.json5" for n in ("router", *ROLES)
+        f"{n}.json5" for n in ("router", "router-client", *ROLES)
     )
-    assert main([str(tmp_path / "d"), "--days", "0"]) == 2
-    assert "at least 1 day" in capsys.readouterr().err
+    for bad in ("0s", "-1d", "soon", "3w"):
+        assert main([str(tmp_path / "d"), f"--lifetime={bad}"]) == 2
+        assert "lifetime" in capsys.readouterr().err
 
 
 def test_launch_specs_give_each_role_its_files(files):
@@ -339,6 +350,7 @@ def test_secure_launch_actor_drops_and_counts_batches_while_the_learner_is_down(
     goes (SIGSTOP: the router drops it at the end of its lease), the actor of a
     ``bpp launch --secure`` says so, drops its batches and counts them in
     ``dropped/no_learner``, and sends again once the learner is back."""
+    import datetime
     import re
     import signal
 
@@ -352,7 +364,8 @@ def test_secure_launch_actor_drops_and_counts_batches_while_the_learner_is_down(
     endpoint = f"tcp/127.0.0.1:{free_port}"
     log_path = tmp_path / "launch.log"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
-    args = ["launch", "--secure", "--actors", "1", "--config", str(path), "--router", endpoint]
+    args = ["launch", "--secure", "--actors", "1", "--config", str(path), "--router", endpoint,
+            "--cert-lifetime", "2h"]  # fmt: skip
     with open(log_path, "w") as log:
         launcher = subprocess.Popen(
             [sys.executable, "-m", "services.cli", *args],
@@ -377,6 +390,10 @@ def test_secure_launch_actor_drops_and_counts_batches_while_the_learner_is_down(
         pids = {m[0]: int(m[1]) for m in re.findall(r"started (\w+) \(pid (\d+)\)", log_text())}
         groups += list(pids.values())
         files = SecureFiles(tmp_path / "runs" / ".secure" / run_id)
+        ca = x509.load_pem_x509_certificate(files.ca.read_bytes())
+        assert ca.not_valid_after_utc - ca.not_valid_before_utc == datetime.timedelta(
+            hours=2, minutes=5
+        )  # --cert-lifetime, from five minutes back
         watch = _SecureMetrics(f"tls/127.0.0.1:{free_port}", files, run_id)
         until(lambda: "actor0" in watch.latest, 30, "the actor's metrics")
         assert watch.get("actor0", "dropped/no_learner") == 0
@@ -400,3 +417,232 @@ def test_secure_launch_actor_drops_and_counts_batches_while_the_learner_is_down(
                 os.killpg(group, signal.SIGKILL)
         if launcher.poll() is None:
             launcher.wait(10)
+
+
+# ---- each role checks its own health ------------------------------------------------------
+def test_each_role_checks_its_health_with_its_own_files_only(router, files):
+    """A container holds only its own role's files (compose.secure.yaml, deploy/k8s/secure),
+    so each `bpp health` logs in as that role: the learner's reads its own metrics, the
+    actor's queries the actors' tokens, the router's logs in as the router (which the ACL
+    lets do nothing else)."""
+    import threading
+
+    from services.config import RunConfig
+    from services.health import check_health
+    from services.messages import MetricsReport
+    from services.wire import encode_metrics
+
+    def join(role: str) -> ZenohTransport:
+        return ZenohTransport.open(RUN, role_config(router, files, role), deadline_s=10)
+
+    def check(role: str, as_: str, actor: str | None = None):
+        config = RunConfig(run_id=RUN, transport=role_config(router, files, as_))
+        return check_health(config, role, actor, timeout_s=3.0)
+
+    learner, actor = join("learner"), join("actor")
+    stop = threading.Event()
+
+    def beat() -> None:  # the learner's main loop: a metrics frame every 0.2 s
+        step = 0
+        while not stop.wait(0.2):
+            report = MetricsReport("learner", step, time.time(), {"n_updates": 7.0})
+            learner.put("metrics", "learner", encode_metrics(report, RUN))
+            step += 1
+
+    beater = threading.Thread(target=beat, daemon=True)
+    try:
+        learner.declare_alive("learner", "learner0")
+        actor.declare_alive("actor", "actor3")
+        beater.start()
+        report = check("learner", "learner")
+        assert report.healthy, report.detail
+        assert report.detail.startswith("learner0 runs: step ") and "7 updates" in report.detail
+        assert check("actor", "actor", "actor3").healthy
+        gone = check("actor", "actor", "actor4")
+        assert not gone.healthy and gone.detail.endswith("actor4 is not alive")
+        assert check("router", "router").healthy
+        assert check("dashboard", "dashboard").healthy
+        # The router's own login may do nothing else: it sees no token and no metrics.
+        assert not check("learner", "router").healthy
+    finally:
+        stop.set()
+        if beater.is_alive():
+            beater.join(5)
+        actor.close()
+        learner.close()
+
+
+# ---- certificate lifetime -----------------------------------------------------------------
+def _expired_set(directory: Path, lifetime_s: float = 2.0) -> SecureFiles:
+    """A run's files whose certificates expire ``lifetime_s`` after they are made; returns
+    once they have."""
+    import datetime
+
+    made = write_secrets(directory, RUN, lifetime=datetime.timedelta(seconds=lifetime_s))
+    expiry = x509.load_pem_x509_certificate(made.ca.read_bytes()).not_valid_after_utc
+    # TLS compares whole seconds, the last one included.
+    while datetime.datetime.now(datetime.UTC) <= expiry + datetime.timedelta(seconds=1.1):
+        time.sleep(0.1)
+    return made
+
+
+def _when(path: Path) -> str:
+    from services.certificates import utc_text
+
+    return utc_text(x509.load_pem_x509_certificate(path.read_bytes()).not_valid_after_utc)
+
+
+def _router_on(files: SecureFiles, port: int):
+    config = TransportConfig(zenoh_config=files.router_config)
+    return zenoh.open(make_zenoh_config(config, mode="router", listen=[f"tls/127.0.0.1:{port}"]))
+
+
+def test_expired_certificates_are_named_by_the_connect_error_and_by_bpp_health(tmp_path, free_port):
+    from service_procs import write_config
+
+    from services.certificates import CertificateError
+
+    old = _expired_set(tmp_path / "old")
+    endpoint = f"tls/127.0.0.1:{free_port}"
+    session = _router_on(old, free_port)  # a router serving an expired certificate
+    try:
+        with pytest.raises(CertificateError) as caught:
+            open_zenoh(role_config(endpoint, old, "actor"), deadline_s=1.5)
+        message = str(caught.value)
+        assert message.startswith("certificate expired: ")
+        assert "no Zenoh router" not in message
+        when = _when(old.certificate("actor"))
+        assert f"the client certificate {old.certificate('actor')} (actor) expired at {when}" in (
+            message
+        )
+        assert f"the CA certificate {old.ca} (bpp run CA) expired at {when}" in message
+        assert f"the router's certificate at {endpoint} (router) expired at {when}" in message
+        assert "docs/security.md" in message
+
+        # bpp health (the router's own check, as in compose.secure.yaml) says the same.
+        config = write_config(tmp_path / "c.json", RUN, tmp_path / "runs")
+        result = subprocess.run(
+            [sys.executable, "-m", "services.cli", "health", "--role", "router",
+             "--config", str(config), "--timeout", "2",
+             "--set", f'transport.connect=["{endpoint}"]',
+             "--set", f"transport.zenoh_config={old.client_config('router')}",
+             "--set", f"transport.credentials_file={old.credentials_file('router')}"],
+            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True,
+            text=True, timeout=60,
+        )  # fmt: skip
+        assert result.returncode == 1, result.stdout + result.stderr
+        line = result.stdout.strip()
+        assert line.startswith("unhealthy: certificate expired: "), line
+        assert f"the client certificate {old.certificate('router')} (router) expired at " in line
+        assert "router not reached" not in line
+    finally:
+        session.close()
+
+
+def test_the_error_names_only_the_certificate_that_expired(tmp_path, free_port, files):
+    """A client whose own certificate expired, and a router whose certificate expired: each
+    message names that one certificate, not the ones still valid."""
+    from services.certificates import CertificateError
+
+    old = _expired_set(tmp_path / "old")
+    endpoint = f"tls/127.0.0.1:{free_port}"
+    # This run's CA, with an expired client certificate and key.
+    mixed = tmp_path / "mixed.json5"
+    expired = old.certificate("actor")
+    tls = {"root_ca_certificate": str(files.ca), "connect_certificate": str(expired),
+           "connect_private_key": str(expired.with_suffix(".key")),
+           "enable_mtls": True}  # fmt: skip
+    mixed.write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
+    own_expired = TransportConfig(
+        connect=[endpoint], zenoh_config=mixed, credentials_file=files.credentials_file("actor")
+    )
+    session = _router_on(files, free_port)  # valid certificates
+    try:
+        with pytest.raises(CertificateError) as caught:
+            open_zenoh(own_expired, deadline_s=1.5)
+        message = str(caught.value)
+        assert message.startswith("certificate expired: the client certificate ")
+        assert str(old.certificate("actor")) in message
+        assert "CA certificate" not in message and "router's certificate" not in message
+    finally:
+        session.close()
+
+    session = _router_on(old, free_port)  # the router's certificate expired; the client's not
+    try:
+        with pytest.raises(CertificateError) as caught:
+            open_zenoh(role_config(endpoint, files, "actor"), deadline_s=1.5)
+        message = str(caught.value)
+        assert message.startswith(f"certificate expired: the router's certificate at {endpoint}")
+        assert "client certificate" not in message and "CA certificate" not in message
+    finally:
+        session.close()
+
+
+def test_valid_certificates_never_read_as_expired(router, files):
+    """The check does not blame certificates that are valid: no router at the endpoint is
+    still "no Zenoh router" (and a router that refuses the credentials too:
+    test_strangers_cannot_connect)."""
+    from conftest import pick_free_port
+
+    from services.certificates import certificate_error, client_certificates
+
+    assert certificate_error(role_config(router, files, "actor")) is None
+    seen = {c.label.split(" ")[1] for c in client_certificates(role_config(router, files, "actor"))}
+    assert seen == {"CA", "client", "router's"}  # it did look at all three
+    nobody = role_config(f"tls/127.0.0.1:{pick_free_port()}", files, "actor")
+    with pytest.raises(ConnectionError, match="no Zenoh router"):
+        open_zenoh(nobody, deadline_s=1.0)
+
+
+def test_a_healthy_check_names_a_certificate_that_expires_soon(tmp_path):
+    import datetime
+
+    from conftest import pick_free_port
+
+    from services.config import RunConfig
+    from services.health import check_health
+
+    soon = write_secrets(tmp_path / "soon", RUN, lifetime=datetime.timedelta(days=2))
+    later = write_secrets(tmp_path / "later", RUN)  # 30 days
+    for made, note in ((soon, True), (later, False)):
+        port = pick_free_port()
+        session = _router_on(made, port)
+        try:
+            endpoint = f"tls/127.0.0.1:{port}"
+            config = RunConfig(run_id=RUN, transport=role_config(endpoint, made, "dashboard"))
+            report = check_health(config, "dashboard", timeout_s=5.0)
+        finally:
+            session.close()
+        assert report.healthy, report.detail
+        expected = (
+            f"; the client certificate {made.certificate('dashboard')} (dashboard) expires at "
+            f"{_when(made.certificate('dashboard'))}, in 2.0 days"
+        )
+        assert (expected in report.detail) is note, report.detail
+
+
+def test_renew_before_keeps_a_valid_set_and_replaces_an_expiring_one(tmp_path, capsys):
+    from services.secure import main
+
+    d = tmp_path / "s"
+    args = [str(d), "--per-role", "--host", "router", "--renew-before", "7d"]
+    assert main(args) == 0  # nothing there yet: a new set
+    assert "making new secrets" in capsys.readouterr().out
+    ca = (d / "router" / "ca.pem").read_bytes()
+    assert main(args) == 0
+    assert "kept the secrets" in capsys.readouterr().out
+    assert (d / "router" / "ca.pem").read_bytes() == ca
+    (d / "actor" / "actor.key").unlink()  # incomplete: made anew
+    assert main(args) == 0
+    assert "are missing" in capsys.readouterr().out
+    assert (d / "router" / "ca.pem").read_bytes() != ca
+    ca = (d / "router" / "ca.pem").read_bytes()
+    assert main([*args[:-1], "31d"]) == 0  # 30 days left is within 31: made anew
+    assert "expires at" in capsys.readouterr().out
+    assert (d / "router" / "ca.pem").read_bytes() != ca
+    # Each identity's directory holds its own files only, all 0600 in 0700 directories.
+    for identity in IDENTITIES:
+        sub = d / identity
+        assert stat.S_IMODE(sub.stat().st_mode) == 0o700
+        assert sorted(p.name for p in sub.iterdir()) == sorted(identity_files(identity))
+        assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in sub.iterdir())
