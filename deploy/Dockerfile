@@ -65,12 +65,15 @@ RUN pip install ".[all]" \
 FROM system AS runtime
 COPY --from=build /opt/bpp /opt/bpp
 # A numeric user, so that Kubernetes' runAsNonRoot can check it. /runs (the run directories)
-# and /run/secrets/bpp (compose.secure.yaml's Zenoh credentials) are its own, and so are the
-# named volumes mounted there, which start as a copy of them.
+# and /run/secrets/bpp (compose.secure.yaml's Zenoh credentials: one volume per identity,
+# mounted there in its service, and in the one-shot `secrets` service at
+# /run/secrets/bpp/<identity>) are its own, and so are the named volumes mounted there,
+# which start as a copy of them.
 RUN useradd --create-home --uid 10001 --user-group bpp \
-    && mkdir -p /runs /run/secrets/bpp \
-    && chown 10001:10001 /runs /run/secrets/bpp \
-    && chmod 0700 /run/secrets/bpp
+    && mkdir -p /runs /run/secrets/bpp/router /run/secrets/bpp/learner \
+        /run/secrets/bpp/actor /run/secrets/bpp/dashboard \
+    && chown -R 10001:10001 /runs /run/secrets/bpp \
+    && chmod -R 0700 /run/secrets/bpp
 WORKDIR /app
 COPY configs ./configs
 USER 10001:10001

@@ -27,7 +27,7 @@ import sys
 import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import pytest
@@ -180,14 +180,6 @@ class Compose:
         self.volumes = {name: tmp / "volumes" / name for name in self.spec.get("volumes", {})}
         for path in self.volumes.values():
             path.mkdir(parents=True)
-        self.all_mounts = sorted(  # every named volume's mount point, for file contents
-            {
-                (self.volumes[e.split(":")[0]], e.split(":")[1])
-                for service in self.services.values()
-                for e in service.get("volumes", [])
-                if e.split(":")[0] in self.volumes
-            }
-        )
         self.completed: set[str] = set()  # one-shot services that exited 0
         self.procs: dict[str, subprocess.Popen] = {}
         self.groups: list[int] = []  # every process group started, to check none is left
@@ -202,27 +194,46 @@ class Compose:
         return [node] if isinstance(node, str) else []
 
     # ---- what Docker does to a container ---------------------------------------
-    def _mounts(self, service: dict[str, Any]) -> list[tuple[Path, str]]:
-        out = []
+    def mounts(self, name: str) -> list[tuple[Path, str]]:
+        """``(local path, container path)`` of each of service ``name``'s mounts: its named
+        volumes, its bind mounts, and a local directory for each directory that holds a
+        named volume's mount point (e.g. ``/run/secrets/bpp`` above
+        ``/run/secrets/bpp/actor``), with the mount points in it as links."""
+        service = self.services[name]
+        volumes = []
         for entry in service.get("volumes", []):
             source, target = entry.split(":")[:2]
             if source in self.volumes:
-                out.append((self.volumes[source], target))
-            else:
-                out.append((self._bind(source), target))
-        return out
+                volumes.append((self.volumes[source], target))
+        targets = {target for _, target in volumes}
+        parents = {str(PurePosixPath(t).parent) for t in targets} - targets - {"/"}
+        for parent in sorted(parents):
+            local = self.tmp / "containers" / name / "fs" / parent.lstrip("/")
+            local.mkdir(parents=True, exist_ok=True)
+            for source, target in volumes:
+                link = local / PurePosixPath(target).name
+                if PurePosixPath(target).parent == PurePosixPath(parent) and not link.exists():
+                    link.symlink_to(source)
+            volumes.append((local, parent))
+        binds = [
+            (self._bind(name, source, volumes), target)
+            for source, target in (e.split(":")[:2] for e in service.get("volumes", []))
+            if source not in self.volumes
+        ]
+        return volumes + binds
 
-    def _bind(self, source: str) -> Path:
+    def _bind(self, name: str, source: str, volumes: list[tuple[Path, str]]) -> Path:
         """A bind-mounted directory; config files in it (JSON5) name container paths, so they
-        are read from a copy with those paths translated, as a mount namespace would."""
+        are read from a copy with those paths translated by service ``name``'s own volumes,
+        as its mount namespace would."""
         path = (COMPOSE.parent / source).resolve()
         if not path.is_dir() or not any(path.glob("*.json5")):
             return path
-        copy = self.tmp / "binds" / path.name
+        copy = self.tmp / "binds" / name / path.name
         if not copy.exists():
             copy.mkdir(parents=True)
             for file in path.iterdir():
-                (copy / file.name).write_text(self._rewrite(file.read_text(), self.all_mounts))
+                (copy / file.name).write_text(self._rewrite(file.read_text(), volumes))
         return copy
 
     def _rewrite(self, text: str, mounts: list[tuple[Path, str]]) -> str:
@@ -243,7 +254,7 @@ class Compose:
     def argv(self, name: str, command: list[str] | None = None) -> tuple[list[str], dict, Path]:
         """argv, environment and working directory of one replica of ``name``."""
         service = self.services[name]
-        mounts = self._mounts(service)
+        mounts = self.mounts(name)
         workdir = service.get("working_dir", "/")
         cwd = self.tmp / "containers" / name
         cwd.mkdir(parents=True, exist_ok=True)
@@ -581,10 +592,63 @@ def test_secure_override_uses_deploy_zenoh_and_parses(monkeypatch):
         for command in (layer.get("command"), layer.get("healthcheck", {}).get("test", [])[2:]):
             if command:
                 _parser().parse_args(command)
-    referenced = set(re.findall(r"/etc/bpp/zenoh/([\w.]+)", SECURE.read_text()))
-    assert referenced == {"router.json5", "learner.json5", "actor.json5", "dashboard.json5"}
+    referenced = set(re.findall(r"/etc/bpp/zenoh/([\w.-]+)", SECURE.read_text()))
+    assert referenced == {
+        "router.json5", "router-client.json5", "learner.json5", "actor.json5", "dashboard.json5"
+    }  # fmt: skip
     for name in referenced:
         assert (ROOT / "deploy" / "zenoh" / name).is_file(), f"deploy/zenoh/{name}"
+
+
+def test_secure_compose_gives_each_service_only_its_own_roles_secrets(tmp_path):
+    """compose.yaml + compose.secure.yaml: after the one-shot `secrets` service has made the
+    run's files, each service's container (its mounts, as Docker would give them) holds its
+    own role's certificate, key and password and the CA certificate, and no byte of any
+    other identity's key or password; its environment names files it can read."""
+    from services.secure import IDENTITIES, identity_files
+
+    compose = Compose(tmp_path, {}, scale={}, files=(COMPOSE, SECURE))
+    try:
+        (oneshot,) = compose.up("secrets")
+        assert compose.procs[oneshot].wait(60) == 0, compose.log(oneshot)
+    finally:
+        compose.close()
+    assert not compose.leftovers()
+    # The secrets of every identity, wherever the one-shot service wrote them.
+    written = {p.name: p for v in compose.volumes.values() for p in v.rglob("*") if p.is_file()}
+    lines = written["users.txt"].read_text().split()
+    passwords = dict(line.split(":", 1) for line in lines)
+    assert sorted(passwords) == sorted(IDENTITIES)
+    keys = {i: written[f"{i}.key"].read_bytes() for i in IDENTITIES}
+    assert all(k.startswith(b"-----BEGIN PRIVATE KEY-----") for k in keys.values())
+
+    roles = ("router", "learner", "actor", "dashboard")  # each service runs as its identity
+    assert set(compose.services) == {*roles, "secrets"}
+    for name in roles:
+        readable: dict[str, bytes] = {}  # container path -> content, as Docker mounts them
+        for entry in compose.services[name]["volumes"]:
+            source, target = entry.split(":")[:2]
+            local = compose.volumes.get(source) or (ROOT / source)
+            for path in [local] if local.is_file() else sorted(local.rglob("*")):
+                if path.is_file():
+                    readable[f"{target}/{path.relative_to(local)}"] = path.read_bytes()
+        secrets_seen = {p.rsplit("/", 1)[1] for p in readable if p.startswith("/run/secrets/")}
+        assert secrets_seen == set(identity_files(name)), name
+        # The router checks the passwords, so its dictionary holds them all; nothing else does.
+        others = {p: c for p, c in readable.items() if p != "/run/secrets/bpp/users.txt"}
+        everything = b"\n".join(others.values())
+        for other in set(IDENTITIES) - {name}:
+            assert keys[other] not in b"\n".join(readable.values()), f"{name} can read {other}.key"
+            assert passwords[other].encode() not in everything, f"{name} holds {other}'s password"
+        assert keys[name] in everything and passwords[name].encode() in everything
+        # The service runs, and its healthcheck logs in, with files of its own.
+        env = compose.services[name]["environment"]
+        credentials, config = (
+            env["BPP_TRANSPORT__CREDENTIALS_FILE"], env["BPP_TRANSPORT__ZENOH_CONFIG"]
+        )  # fmt: skip
+        assert credentials == f"/run/secrets/bpp/{name}.credentials"
+        assert config in readable and f"/run/secrets/bpp/{name}.key" in readable[config].decode()
+        assert "--set" not in compose.services[name]["healthcheck"]["test"], name
 
 
 def test_compose_commands_are_valid_bpp_commands(monkeypatch):
@@ -680,6 +744,101 @@ def test_kubernetes_run_config_commands_resources_and_probes(monkeypatch):
     actor = documents["Deployment", "bpp-actor"]["spec"]["template"]["spec"]["containers"][0]
     assert actor["resources"]["requests"]["cpu"] == actor["resources"]["limits"]["cpu"] == "1"
     assert actor["args"] == ["actor", "--index", "hostname"]
+
+
+#: The keys strategic merge patches merge these lists of the manifests by (as kubectl and
+#: kustomize do for the core types); any other list is replaced.
+_MERGE_KEYS = {"containers": "name", "volumes": "name", "volumeMounts": "mountPath", "env": "name"}
+
+
+def strategic_merge(base: Any, patch: Any, field: str = "") -> Any:
+    """``patch`` applied to ``base`` as a strategic merge patch (the subset these files use)."""
+    if isinstance(base, dict) and isinstance(patch, dict):
+        out = dict(base)
+        for key, value in patch.items():
+            out[key] = strategic_merge(base[key], value, key) if key in base else value
+        return out
+    if isinstance(base, list) and isinstance(patch, list) and field in _MERGE_KEYS:
+        key = _MERGE_KEYS[field]
+        out = list(base)
+        for item in patch:
+            at = [i for i, old in enumerate(out) if old[key] == item[key]]
+            if at:
+                out[at[0]] = strategic_merge(out[at[0]], item)
+            else:
+                out.append(item)
+        return out
+    return patch
+
+
+def k8s_secure_documents() -> dict[tuple[str, str], dict[str, Any]]:
+    """deploy/k8s/secure: the base's documents with the overlay's patches applied."""
+    overlay = K8S / "secure"
+    kustomization = yaml.safe_load((overlay / "kustomization.yaml").read_text())
+    assert kustomization["resources"] == ["../"]
+    patches = sorted(p["path"] for p in kustomization["patches"])
+    assert patches == sorted(
+        p.name for p in overlay.glob("*.yaml") if p.name != "kustomization.yaml"
+    )
+    documents = {(d["kind"], d["metadata"]["name"]): d for _, d in k8s_documents()}
+    for path in patches:
+        patch = yaml.safe_load((overlay / path).read_text())
+        key = (patch["kind"], patch["metadata"]["name"])
+        assert key in documents, f"{path} patches no manifest of deploy/k8s"
+        documents[key] = strategic_merge(documents[key], patch)
+    return documents
+
+
+def test_kubernetes_secure_overlay_mounts_one_secret_per_role(monkeypatch):
+    """deploy/k8s/secure: every pod mounts its own role's Secret at /run/secrets/bpp and no
+    other; its process and probes read that role's Zenoh config and password from it; the
+    files there are those of `python -m services.secure --per-role` for the role, and every
+    pod may read them (group 10001); the documents still validate."""
+    from services.secure import identity_files
+
+    pytest.importorskip("kubernetes", reason="the kubernetes client is not installed")
+    documents = k8s_secure_documents()
+    for key, document in documents.items():
+        assert k8s_round_trip(document) == document, key
+    env = documents["ConfigMap", "bpp-env"]["data"]
+    assert env["BPP_TRANSPORT__CONNECT"] == '["tls/bpp-router:7447"]'
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    workloads = {
+        "router": documents["Deployment", "bpp-router"],
+        "learner": documents["StatefulSet", "bpp-learner"],
+        "actor": documents["Deployment", "bpp-actor"],
+        "dashboard": documents["Deployment", "bpp-dashboard"],
+    }
+    secret_names = set()
+    for role, workload in workloads.items():
+        pod = workload["spec"]["template"]["spec"]
+        secrets = [v for v in pod["volumes"] if "secret" in v]
+        assert [v["secret"]["secretName"] for v in secrets] == [f"bpp-zenoh-{role}"], role
+        secret_names.add(secrets[0]["secret"]["secretName"])
+        assert secrets[0]["secret"]["defaultMode"] == 0o440
+        assert pod["securityContext"]["fsGroup"] == 10001  # the group that may read them
+        (container,) = pod["containers"]
+        mounts = [m for m in container["volumeMounts"] if m["name"] == secrets[0]["name"]]
+        assert mounts == [{"name": "zenoh", "mountPath": "/run/secrets/bpp", "readOnly": True}]
+        own = {e["name"]: e["value"] for e in container["env"]}
+        files = set(identity_files(role))
+        config = "router-client.json5" if role == "router" else f"{role}.json5"
+        assert own["BPP_TRANSPORT__ZENOH_CONFIG"] == f"/run/secrets/bpp/{config}"
+        assert own["BPP_TRANSPORT__CREDENTIALS_FILE"] == f"/run/secrets/bpp/{role}.credentials"
+        assert {config, f"{role}.credentials"} <= files
+        for variable, value in own.items():
+            monkeypatch.setenv(variable, value)
+        probes = [container[p]["exec"]["command"] for p in ("livenessProbe", "startupProbe")
+                  if "exec" in container.get(p, {})]  # fmt: skip
+        for command in (container["args"], *(p[1:] for p in probes)):
+            _parser().parse_args(command)  # valid bpp commands, in the pod's environment
+            named = re.findall(r"/run/secrets/bpp/([\w.-]+)", " ".join(command))
+            assert set(named) <= files, (role, named)
+    assert workloads["router"]["spec"]["template"]["spec"]["containers"][0]["args"][-2:] == [
+        "--zenoh-config", "/run/secrets/bpp/router.json5"
+    ]  # fmt: skip
+    assert len(secret_names) == 4  # one Secret per identity
 
 
 # ---- the Dockerfile -----------------------------------------------------------------------
@@ -866,27 +1025,67 @@ def test_two_peered_routers_join_one_run(tmp_path):
 
 
 @pytest.mark.slow
-def test_secure_override_runs_a_tls_router_that_admits_only_credentials(tmp_path):
+def test_secure_override_trains_with_each_service_on_its_own_credentials(tmp_path):
     """compose.yaml + compose.secure.yaml without Docker: the one-shot `secrets` service makes
-    the credentials, the router listens on TLS with deploy/zenoh/router.json5, the router's
-    own healthcheck (TLS, client certificate and password of the dashboard role) passes, and
-    compose.yaml's plain one, without credentials, is refused."""
+    one volume of files per identity, the router listens on TLS with
+    deploy/zenoh/router.json5, the learner trains on an actor's data, and every healthcheck
+    passes, each logged in as its own service's role (the router as itself); compose.yaml's
+    plain one, without credentials, is refused. A second `up` keeps the credentials."""
     pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
-    variables = {"BPP_RUN_ID": "secure-test"}
-    compose = Compose(tmp_path, variables, scale={}, files=(COMPOSE, SECURE))
+    from services.secure import identity_files
+
+    configs = tmp_path / "configs"
+    configs.mkdir()
+    (configs / "tiny.yaml").write_text(yaml.safe_dump(TEST_CONFIG))
+    run_id = "secure-test"
+    variables = {
+        "BPP_CONFIGS": str(configs),
+        "BPP_CONFIG": "configs/tiny.yaml",
+        "BPP_RUN_ID": run_id,
+    }
+    compose = Compose(tmp_path, variables, scale={"actor": 1}, files=(COMPOSE, SECURE))
     plain = Compose(tmp_path / "plain", variables, scale={})
+    run_dir = compose.volumes["runs"] / run_id
     try:
         compose.up("router")
         assert "secrets" in compose.completed
-        secrets_dir = compose.volumes["zenoh-secrets"]
-        assert {"ca.pem", "users.txt", "dashboard.credentials"} <= {
-            p.name for p in secrets_dir.iterdir()
-        }
+        for identity in ("router", "learner", "actor", "dashboard"):
+            held = {p.name for p in compose.volumes[f"zenoh-{identity}"].iterdir()}
+            assert held == set(identity_files(identity)), identity
         assert compose.wait_healthy("router-1", 90).startswith("healthy: router ")
         plain.ports, plain.hostnames = compose.ports, compose.hostnames
         refused = plain.healthcheck("router-1")
         assert refused.returncode == 1, refused.stdout + refused.stderr
+        compose.up("learner")
+        (actor,) = compose.up("actor")
+        compose.up("dashboard")
+
+        def trained() -> bool:
+            for name, proc in compose.procs.items():
+                assert proc.poll() is None, f"{name} exited early:\n{compose.log(name)}"
+            records = [r for r in metrics(run_dir) if r["kind"] == "train"]
+            return bool(records) and records[-1]["n_updates"] > 0
+
+        wait_for(trained, 150, "updates from the learner over TLS")
+        assert [r for r in metrics(run_dir) if r["kind"] == "train"][-1]["rejected_total"] == 0
+        with ThreadPoolExecutor(2) as pool:
+            replicas = list(compose.procs)
+            healthy = dict(zip(replicas, pool.map(compose.wait_healthy, replicas), strict=True))
+        assert re.fullmatch(r"healthy: learner0 runs: step \d+, \d+ updates", healthy["learner-1"])
+        index = index_from_hostname(compose.hostnames[actor])
+        assert healthy[actor] == f"healthy: actor{index} is alive"
+        assert healthy["dashboard-1"].startswith("healthy: router ")
+        for name in ("dashboard", "actor", "learner", "router"):
+            statuses = compose.stop(name)
+            assert set(statuses.values()) == {0}, (name, statuses)
+        # The next `up` runs `secrets` again, which keeps a set that is valid for long enough.
+        ca = (compose.volumes["zenoh-router"] / "ca.pem").read_bytes()
+        compose.completed.discard("secrets")
+        compose.up("router")
+        assert "kept the secrets" in compose.log("secrets-1")
+        assert (compose.volumes["zenoh-router"] / "ca.pem").read_bytes() == ca
+        assert compose.wait_healthy("router-1", 90).startswith("healthy: router ")
         assert compose.stop("router") == {"router-1": 0}
     finally:
         compose.close()
-    assert not compose.leftovers()
+    assert not compose.procs and not compose.leftovers()
