@@ -213,7 +213,7 @@ def certificate_error(
         return None
     router = ", ".join(config.connect) or "(no endpoint)"
     return CertificateError(
-        f"{problems}. No session with the router at {router} can open with it: make new "
+        f"{problems}. No new session with the router at {router} can open: make new "
         "certificates and restart the router and the services with them (docs/security.md, "
         "'Certificate lifetime and rotation')"
     )

@@ -479,11 +479,17 @@ def _expired_set(directory: Path, lifetime_s: float = 2.0) -> SecureFiles:
     import datetime
 
     made = write_secrets(directory, RUN, lifetime=datetime.timedelta(seconds=lifetime_s))
-    expiry = x509.load_pem_x509_certificate(made.ca.read_bytes()).not_valid_after_utc
+    _wait_until_expired(made)
+    return made
+
+
+def _wait_until_expired(files: SecureFiles) -> None:
+    import datetime
+
+    expiry = x509.load_pem_x509_certificate(files.ca.read_bytes()).not_valid_after_utc
     # TLS compares whole seconds, the last one included.
     while datetime.datetime.now(datetime.UTC) <= expiry + datetime.timedelta(seconds=1.1):
         time.sleep(0.1)
-    return made
 
 
 def _when(path: Path) -> str:
@@ -537,6 +543,36 @@ def test_expired_certificates_are_named_by_the_connect_error_and_by_bpp_health(t
         assert "router not reached" not in line
     finally:
         session.close()
+
+
+def test_sessions_opened_before_expiry_keep_working_and_new_ones_fail(tmp_path, free_port):
+    """What docs/security.md says of expiry: a run goes on past it; its next connect fails."""
+    import datetime
+
+    from services.certificates import CertificateError
+
+    made = write_secrets(tmp_path / "s", RUN, lifetime=datetime.timedelta(seconds=4))
+    endpoint = f"tls/127.0.0.1:{free_port}"
+    router = _router_on(made, free_port)
+    learner = dashboard = None
+    try:
+        learner = ZenohTransport.open(RUN, role_config(endpoint, made, "learner"), deadline_s=5)
+        dashboard = ZenohTransport.open(RUN, role_config(endpoint, made, "dashboard"), 5)
+        seen: list[bytes] = []
+        dashboard.subscribe("metrics", lambda source, payload: seen.append(payload))
+        time.sleep(0.5)
+        learner.put("metrics", "learner", b"before")
+        assert wait_until(lambda: seen == [b"before"])
+        _wait_until_expired(made)
+        learner.put("metrics", "learner", b"after")
+        assert wait_until(lambda: seen == [b"before", b"after"])
+        with pytest.raises(CertificateError, match=r"^certificate expired: "):
+            open_zenoh(role_config(endpoint, made, "actor"), deadline_s=1.0)
+    finally:
+        for t in (dashboard, learner):
+            if t is not None:
+                t.close()
+        router.close()
 
 
 def test_the_error_names_only_the_certificate_that_expired(tmp_path, free_port, files):
