@@ -1,37 +1,46 @@
-# PickCube-v1 with SAC and the BPP pose head (bpp_pose_tanh).
-# ManiSkill3 on the CPU sim (needs a Vulkan device, see README). The head's
-# translation and gripper live in (-1, 1), the scale of the 'delta' action mode.
+# PickCube-v1 with SAC and the BPP pose head (bpp_pose_tanh), next-best-pose actions.
+# ManiSkill3 on the CPU sim (needs a Vulkan device, see README). An action is an
+# absolute TCP target pose in the base frame, held until the arm settles; the
+# head's translation lives in the task's workspace (where the cube and the goal
+# can be, plus 5 cm). A scripted policy solves it in 4 actions (above the cube,
+# down, close the gripper, carry it to the goal); episodes are 8 actions long.
+# The reward is ManiSkill's normalized dense reward minus 1, and success ends the
+# episode, so every action before success costs (docs/maniskill.md).
 # Train: bpp train --config configs/pickcube_sac_bpp.yaml
 run_id: pickcube-sac-bpp
 seed: 0
 env:
   name: PickCube-v1
-  action_mode: delta
+  action_mode: next_best_pose
   num_envs: 1
 algo: sac
 head:
   kind: bpp_pose_tanh
 sac:
-  # Stable-Baselines3's defaults (256x256 ReLU actor and twin critics).
+  # Stable-Baselines3's defaults (256x256 ReLU actor and twin critics), except
+  # the discount and the initial temperature below.
   learning_rate: 3.0e-4
   buffer_size: 1000000
   batch_size: 256
   tau: 0.005
-  gamma: 0.99
-  learning_starts: 100
-  # SB3's schedule: one gradient step per vector step of each actor, which
-  # with num_envs 1 is one per transition (replay_ratio 1.0).
+  # A few actions to success: ManiSkill's own SAC baseline uses 0.8 on PickCube.
+  gamma: 0.8
+  learning_starts: 1000
+  # SB3's schedule: one gradient step per transition (replay_ratio 1.0).
   train_freq: 1
   gradient_steps: 1
   n_critics: 2
-  ent_coef: auto
+  # Rewards lie in [-1, 0] per action. SB3's initial alpha of 1 makes the entropy
+  # bonus drown them for thousands of updates; 0.01 lets the reward be heard
+  # from the start, and alpha still adapts to the target entropy.
+  ent_coef: auto_0.01
   net:
     encoder: flatten
     hidden: [256, 256]
     activation: relu
-total_steps: 1000000
-eval_every: 20000
-eval_episodes: 10
-checkpoint_every: 50000
-log_every: 2048
+total_steps: 50000
+eval_every: 5000
+eval_episodes: 20
+checkpoint_every: 5000
+log_every: 1000
 threads: 1

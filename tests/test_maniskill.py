@@ -3,16 +3,14 @@
 Tests marked ``sim`` need mani_skill, sapien and a Vulkan device
 (``scripts/setup_vulkan.sh``). Where one is missing they skip, saying which and
 what to install, except in CI (``CI`` set and not ``false``/``0``), where they
-run and fail: CI must have the simulator. Envs are built once per module and
+run and fail: CI must have the simulator (``tests/conftest.py``). Envs are built once per module and
 reset with a fixed seed in each test, because building one costs up to a few
 seconds.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import os
 
 import numpy as np
 import pytest
@@ -37,32 +35,6 @@ sim = pytest.mark.sim
 pytestmark = pytest.mark.filterwarnings("ignore:__array_wrap__:DeprecationWarning")
 
 GRIPPER_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
-
-
-def _simulator_missing() -> str | None:
-    """Why ManiSkill cannot run here (a missing package or Vulkan device), or None."""
-    for module in ("mani_skill", "sapien"):
-        if importlib.util.find_spec(module) is None:
-            return f"{module} is not installed; install the project's [sim] extra"
-    try:
-        require_vulkan_device()
-    except VulkanUnavailableError as err:
-        return str(err)
-    return None
-
-
-@pytest.fixture(scope="module")
-def simulator() -> None:
-    """Skip (outside CI) when the simulator cannot run; checked once per module."""
-    reason = _simulator_missing()
-    if reason is not None and os.environ.get("CI", "").lower() in ("", "false", "0"):
-        pytest.skip(f"no simulator: {reason}")
-
-
-@pytest.fixture(autouse=True)
-def _sim_tests_need_the_simulator(request: pytest.FixtureRequest) -> None:
-    if request.node.get_closest_marker("sim") is not None:
-        request.getfixturevalue("simulator")
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -480,7 +452,7 @@ def test_reach_pose_success_reward_and_targets(reach_pose) -> None:
     )
     # A pose off the target costs; sending the target solves the task and costs nothing.
     _, reward, terminated, _, info = reach_pose.step(
-        np.concatenate([target[:3] + [0.0, 0.0, 0.05], target[3:], [1.0]])
+        np.concatenate([target[:3] + np.array([0.0, 0.0, 0.05]), target[3:], [1.0]])
     )
     assert not terminated and -1.0 < reward < -0.1
     _, reward, terminated, _, info = reach_pose.step(np.concatenate([target, [1.0]]))

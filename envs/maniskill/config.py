@@ -153,8 +153,7 @@ class ReachPoseConfig(BaseModel):
         100,
         ge=1,
         description=(
-            "Targets the IK cannot reach within the joint limits are redrawn up to this "
-            "many times."
+            "Targets the IK cannot reach within the joint limits are redrawn up to this many times."
         ),
     )
     workspace_margin: float = Field(
