@@ -10,6 +10,13 @@ adapter's own cost. Target: an adapter step within 1.2x of the raw step
 hold and skip ManiSkill's observation on all but its last step, have no raw
 counterpart step for step: ``benchmarks/action_cost.py`` measures them.
 
+Actors: ``Actor.collect`` with a freshly initialised SAC policy (GPP and BPP
+pose heads) on PickCube-v1 ``delta``, with ``env.num_envs`` 1 and 4 envs per
+actor. The time its envs' ``step`` calls take inside ``collect`` is measured
+too, so the actor's efficiency is ``env time / collect time`` on the very
+trajectories it produced (random actions would drive the arm elsewhere, and
+physics costs differ with the motion). Target: >= 0.9 for both heads.
+
 Wahba: episodes per second of ``WahbaEnv`` (one reset + step each) against
 ``WahbaBatch`` (B problems per reset + step).
 
@@ -175,6 +182,49 @@ def bench_maniskill(mode: str, n_actions: int, repeats: int) -> None:
     )
 
 
+def bench_actor(n_steps: int, repeats: int) -> None:
+    from services.actor import Actor
+    from services.config import RunConfig
+
+    for n_envs in (1, 4):
+        for kind in ("gpp_pose_tanh", "bpp_pose_tanh"):
+            config = RunConfig(
+                env={"name": TASK, "action_mode": "delta", "num_envs": n_envs},
+                algo="sac",
+                head={"kind": kind},
+            )
+            actor = Actor(config, actor_index=0)
+            actor.version = 0  # act with the initial weights
+            inner = actor.group.step
+            env_cpu = [0.0]
+
+            def timed(
+                action: np.ndarray, episodes: Any, inner: Any = inner, env_cpu: list = env_cpu
+            ) -> Any:
+                start = time.process_time()
+                out = inner(action, episodes)
+                env_cpu[0] += time.process_time() - start
+                return out
+
+            actor.group.step = timed  # type: ignore[method-assign]
+            actor.collect(4, warmup=False)
+            shares, policy_ms = [], []
+            vector_steps = max(1, n_steps // n_envs)
+            for _ in range(repeats):
+                env_cpu[0] = 0.0
+                start = time.process_time()
+                actor.collect(vector_steps, warmup=False)
+                total = time.process_time() - start
+                shares.append(env_cpu[0] / total)
+                policy_ms.append(1e3 * (total - env_cpu[0]) / vector_steps)
+            actor.close()
+            print(
+                f"Actor {TASK} delta, {kind}, {n_envs} env(s) per actor: env share of collect "
+                f"{np.median(shares):.3f} (target >= 0.9), policy and bookkeeping "
+                f"{np.median(policy_ms):.2f} ms per vector step"
+            )
+
+
 def bench_wahba(episodes: int, batch_size: int, repeats: int) -> None:
     rng = np.random.default_rng(0)
     actions = rng.normal(size=(episodes, 4))
@@ -212,6 +262,7 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     print(f"torch threads: {torch.get_num_threads()}")
     bench_maniskill("delta", args.steps, args.repeats)
+    bench_actor(args.steps // 2, args.repeats)
     bench_wahba(args.wahba_episodes, args.batch_size, args.repeats)
 
 
