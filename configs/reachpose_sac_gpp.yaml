@@ -9,7 +9,11 @@ seed: 0
 env:
   name: ReachPose-v1
   action_mode: next_best_pose
-  num_envs: 1
+  # Four simulators per actor, stepped in turn with one policy call for all four:
+  # the policy's per-call cost, most of a Bingham head's, is then shared
+  # (benchmarks/envs.py: a BPP actor spent 0.85 of its time in the envs with one,
+  # 0.95 with four).
+  num_envs: 4
 algo: sac
 head:
   kind: gpp_pose_tanh
@@ -25,9 +29,9 @@ sac:
   # far-off steps that never come.
   gamma: 0.5
   learning_starts: 500
-  # SB3's schedule: one gradient step per transition (replay_ratio 1.0).
-  train_freq: 1
-  gradient_steps: 1
+  # One gradient step per transition, whatever the number of envs (SB3's
+  # train_freq 1 and gradient_steps 1 would be one per vector step of 4).
+  replay_ratio: 1.0
   n_critics: 2
   # Rewards lie in [-1, 0] per action. SB3's initial alpha of 1 makes the entropy
   # bonus (about 6 nats) drown them for thousands of updates; 0.01 lets the
