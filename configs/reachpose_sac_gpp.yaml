@@ -41,6 +41,14 @@ sac:
     encoder: flatten
     hidden: [256, 256]
     activation: relu
+# The service (bpp launch): a next-best-pose action is a whole hold (about 12
+# control steps); 4 vector steps of 4 envs keep a batch, and so the policy lag and
+# an actor's time to stop, well under a second. At most 2 batches per actor wait in
+# the learner (flow control), so that on a small machine actors do not take the
+# learner's cores to make data it would drop.
+actor:
+  steps_per_batch: 4
+  max_unconsumed: 2
 total_steps: 20000
 eval_every: 2000
 eval_episodes: 20
