@@ -169,6 +169,29 @@ class TransportConfig(BaseModel):
     max_header_bytes: int = Field(
         2**20, ge=256, description="Largest JSON header a receiver parses; larger are rejected."
     )
+    max_abs_obs: float = Field(
+        1e6,
+        gt=0,
+        allow_inf_nan=False,
+        description="Largest |x| of an observation (obs, next_obs) in a transition batch; a batch "
+        "with a larger one is rejected (rejected/out_of_range). No real task comes near 1e6; a "
+        "finite but absurd value would wreck the networks.",
+    )
+    max_abs_action: float = Field(
+        1e6,
+        gt=0,
+        allow_inf_nan=False,
+        description="Largest |x| of an action in a transition batch; larger are rejected "
+        "(rejected/out_of_range).",
+    )
+    max_abs_reward: float = Field(
+        1e6,
+        gt=0,
+        allow_inf_nan=False,
+        description="Largest |r| of a reward in a transition batch; larger are rejected "
+        "(rejected/out_of_range). A reward of 3e38 is a finite float32 that makes SAC's "
+        "parameters NaN in one step.",
+    )
 
 
 class LearnerConfig(BaseModel):
@@ -183,7 +206,37 @@ class LearnerConfig(BaseModel):
         1, ge=1, description="Publish weights every this many policy updates."
     )
     ingest_queue: int = Field(
-        256, ge=1, description="Decoded batches waiting for the learner; beyond, the oldest drops."
+        256,
+        ge=1,
+        description="Decoded batches waiting for the learner; a batch that arrives when this "
+        "many wait is dropped undecoded (dropped/queue).",
+    )
+    ingest_bytes: int = Field(
+        256 * 2**20,
+        ge=1,
+        description="Bytes of frames waiting for the learner (the frames' sizes summed); a "
+        "batch that would take the queue past this is dropped undecoded (dropped/queue). An "
+        "empty queue takes one frame of any size up to transport.max_message_bytes.",
+    )
+    max_senders: int = Field(
+        4096,
+        ge=1,
+        description="Senders (actor ids) whose books the learner keeps. At the cap, a new "
+        "sender takes the place of the one heard from longest ago among those without a "
+        "liveliness token; with none such, its batch is rejected (rejected/too_many_senders).",
+    )
+    sender_ttl_s: float = Field(
+        600.0,
+        gt=0,
+        description="A sender with no liveliness token and no batch for this long is folded "
+        "into the totals (batches_received, lost/gaps) and forgotten (senders_folded).",
+    )
+    metrics_actors: int = Field(
+        64,
+        ge=0,
+        description="Actors with their own books in the learner's metrics (received/<actor>, "
+        "lost/gaps/<actor>, next_seq/<actor>): the live ones first, then those heard from last. "
+        "The totals cover all.",
     )
     metrics_every_s: float = Field(
         2.0, gt=0, description="Publish metrics every this many seconds (learner and actors)."
@@ -195,6 +248,12 @@ class LearnerConfig(BaseModel):
         True,
         description="Evaluate in the learner every eval_every env steps (off when an eval "
         "actor does it: bpp launch --eval-actor). The final evaluation always runs.",
+    )
+    max_updates_per_pass: int = Field(
+        16,
+        ge=1,
+        description="SAC: gradient steps per pass of the learner's loop, at most; between "
+        "passes it takes data in, publishes and reports, so this bounds how long those wait.",
     )
     max_backlog: int = Field(
         64,
@@ -226,6 +285,13 @@ class ActorConfig(BaseModel):
         "are not yet taken by a learner that acknowledged within the last 2 s (an absent "
         "learner is never waited for). None: never wait; what the learner cannot take is "
         "dropped and counted.",
+    )
+    weights_poll_s: float = Field(
+        1.0,
+        gt=0,
+        description="Ask the learner's weights/latest when no weights came for this long: "
+        "weights are published with congestion control DROP, so an actor that was slow to "
+        "read may miss one.",
     )
     max_restarts: int = Field(
         100, ge=0, description="bpp launch: restarts of a failed actor before it gives up."
