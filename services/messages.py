@@ -14,8 +14,13 @@ may start again at version 0). Weights supersede others when their
 ``(incarnation, version)`` is greater, compared lexicographically
 (:attr:`Weights.stamp`). Batches and episode reports carry the stamp of the
 weights that produced them; ``policy_version = -1`` marks uniform warm-up
-actions. Each actor numbers its batches ``seq = 0, 1, 2, ...`` (one per batch
-sent), so the learner can count a gap as lost batches.
+actions. Each actor process numbers its batches ``seq = first_seq, first_seq + 1,
+...`` (one per batch sent; ``first_seq`` is 0 for ``bpp actor``) and stamps them
+with its ``actor_start``, a random number drawn once per process: a stream is
+``(actor_id, actor_start)``. So the learner counts a gap in a stream as lost
+batches, counts the batches lost before the first it received (from
+``first_seq``), tells a restarted actor (a new ``actor_start``) from a replayed
+old frame (a ``seq`` its stream has passed), and refuses the latter.
 
 Array layout of a transition batch: time-major ``T`` steps by ``E`` envs::
 
@@ -79,7 +84,7 @@ __all__ = [
 ]
 
 #: Version of the message layouts; bump on any change of fields or meaning.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _TRANSITION_FLOATS = ("obs", "next_obs", "action", "reward")
 _TRANSITION_FLAGS = ("terminated", "truncated")
@@ -129,7 +134,9 @@ class TransitionBatch:
 
     ``policy_version`` is ``-1`` for steps taken with uniform random
     warm-up actions (no policy involved). ``seq`` is the actor's batch counter
-    (0, 1, 2, ... per ``actor_id``). See the module docstring for the arrays.
+    (``first_seq, first_seq + 1, ...`` per ``(actor_id, actor_start)``, with
+    ``0 <= first_seq <= seq``; ``0 <= actor_start < 2**53``). See the module
+    docstring for the arrays.
     """
 
     actor_id: str
@@ -147,6 +154,8 @@ class TransitionBatch:
     episode_success: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     seq: int = 0
     incarnation: int = 0
+    actor_start: int = 0
+    first_seq: int = 0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -171,8 +180,12 @@ class TransitionBatch:
         owner = "TransitionBatch"
         _check_str(owner, "actor_id", self.actor_id)
         _check_int(owner, "policy_version", self.policy_version, -1)
-        _check_int(owner, "seq", self.seq, 0)
+        _check_int(owner, "first_seq", self.first_seq, 0)
+        _check_int(owner, "seq", self.seq, self.first_seq)
         _check_int(owner, "incarnation", self.incarnation, 0)
+        _check_int(owner, "actor_start", self.actor_start, 0)
+        if self.actor_start >= 2**53:
+            raise ValueError(f"{owner}.actor_start must be < 2**53, got {self.actor_start}")
         for name in ("reward", "obs", "action", "episode_return"):
             a = getattr(self, name)
             if not isinstance(a, np.ndarray):
@@ -202,10 +215,13 @@ class TransitionBatch:
         _check_arrays(owner, self, expect)
 
     def header(self) -> dict[str, Any]:
-        """The JSON part: schema version, who sent it (and its batch number), which weights."""
+        """The JSON part: schema version, who sent it (its stream and batch number), which
+        weights."""
         return {
             "schema_version": SCHEMA_VERSION,
             "actor_id": self.actor_id,
+            "actor_start": int(self.actor_start),
+            "first_seq": int(self.first_seq),
             "seq": int(self.seq),
             "policy_version": int(self.policy_version),
             "incarnation": int(self.incarnation),
@@ -428,7 +444,7 @@ class MetricsReport:
             "source": self.source,
             "step": int(self.step),
             "wall_time": float(self.wall_time),
-            "values": {k: (v if math.isfinite(v) else None) for k, v in self.values.items()},
+            "values": {k: (float(v) if math.isfinite(v) else None) for k, v in self.values.items()},
         }
 
 

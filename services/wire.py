@@ -18,21 +18,38 @@ those of its ``header()``, less ``schema_version``) plus ``arrays``, a list of
 from the start of the array region. Array offsets are multiples of 64 from the
 frame start, so a frame in a 64-aligned buffer has 64-aligned arrays. The
 layout is canonical: one message has exactly one encoding, and a decoder
-rejects any other (misplaced arrays, gaps, non-zero padding, trailing bytes).
+rejects any other. The header is compact JSON (no whitespace) with its keys in
+the encoder's order, each once, floats as Python's ``repr`` writes them and no
+``\\u`` escapes (strings hold no control characters); the arrays are where
+the layout puts them, with zero padding and no trailing bytes.
 
 **Decoding** checks, in this order and before any array is read: the frame
 size cap, the prefix (magic, version, kind), the header size cap, the header
 JSON against a strict pydantic model of flat fields (no coercion, no unknown
-keys; its JSON parser has a nesting limit), the run id, the sender id
-(:data:`ACTOR_ID_PATTERN`, and equal to the key's last segment when given),
-the counters (int64), each array's dtype (each field has exactly one), shape (against
-the receiver's :class:`TransitionSpec` or weights manifest), byte count
-(shape times item size) and place, then the frame's length and padding. Only
-then are the arrays made (read-only, zero-copy ``np.frombuffer`` views of the
-input) and their values checked: finite floats, 0/1 bools, unit quaternions in
-a Bingham head's slot, 0/1/NaN successes. Every failure raises
-:class:`WireError` with a :class:`Reason`; passing an object without the
-buffer protocol is a caller's bug and raises ``TypeError``.
+keys; its JSON parser has a nesting limit), the header's canonical form
+(``non_canonical``: a duplicate key, another key order, whitespace, another
+number format, a ``\\u`` escape), the run id, the sender id
+(:data:`ACTOR_ID_PATTERN`: at most :data:`MAX_ID_LENGTH` characters, not one of
+:data:`RESERVED_IDS` for an actor, and equal to the key's last segment when
+given), the counters (int64; a transition batch's ``first_seq <= seq`` and its
+``actor_start`` below 2**53), each array's dtype (each field has exactly one),
+shape (against the receiver's :class:`TransitionSpec` or weights manifest; no
+negative sizes), byte count (shape times item size) and place, then the
+frame's length and padding. Only then are the arrays made (read-only,
+zero-copy ``np.frombuffer`` views of the input) and their values checked:
+finite floats; observations, actions and rewards within the receiver's
+:class:`Limits` (``out_of_range``; the defaults, ``|x| <= 1e6``, are far
+beyond any real task, and stop a finite but absurd value such as 3e38 from
+reaching a gradient step); 0/1 bools; unit quaternions in a Bingham head's
+slot; 0/1/NaN successes. Every failure raises :class:`WireError` with a
+:class:`Reason`; passing an object without the buffer protocol is a caller's
+bug and raises ``TypeError``. :func:`peek_transitions` runs the checks up to
+the counters alone, so a receiver that will drop a batch anyway (a full
+queue) does not pay for the rest.
+
+A frame of another schema version is refused as ``bad_version`` naming both
+versions: schema 3 added a batch's ``actor_start`` and ``first_seq``, so a
+sender of schema 2 must be upgraded with its receivers.
 
 Nothing here pickles or evaluates input.
 """
@@ -71,11 +88,15 @@ __all__ = [
     "ACTOR_ID_PATTERN",
     "ALIGNMENT",
     "MAGIC",
+    "MAX_ACTOR_START",
     "MAX_COUNTER",
+    "MAX_ID_LENGTH",
     "QUATERNION_TOLERANCE",
+    "RESERVED_IDS",
     "Kind",
     "Limits",
     "Reason",
+    "TransitionHead",
     "TransitionSpec",
     "WireError",
     "decode_episodes",
@@ -88,18 +109,27 @@ __all__ = [
     "encode_probe",
     "encode_transitions",
     "encode_weights",
+    "peek_transitions",
 ]
 
 MAGIC = b"BPPW"
 #: Arrays start at multiples of this many bytes from the frame start.
 ALIGNMENT = 64
+#: Longest actor id or metrics source: ids go into key segments, metric names and acks, so
+#: their length bounds every frame that names them.
+MAX_ID_LENGTH = 64
 #: Actor ids and metric sources are Zenoh key segments: no ``/``, ``*``, ``$``, ``?``, ``#``.
-ACTOR_ID_PATTERN: str = r"^[A-Za-z0-9_-]+$"
+ACTOR_ID_PATTERN: str = rf"^[A-Za-z0-9_-]{{1,{MAX_ID_LENGTH}}}$"
+#: Ids no actor may send as: the learner's own evaluations never travel as episode reports.
+RESERVED_IDS = frozenset({"learner"})
+#: A batch's ``actor_start`` is below 2**53, so that it is exact as a float (acks carry it).
+MAX_ACTOR_START = 2**53 - 1
 #: Largest ``| 1 - ||q|| |`` accepted for a quaternion in a Bingham head's action slot.
 QUATERNION_TOLERANCE = 1e-3
 
 _PREFIX = struct.Struct("<4sHHI")
 _ID = re.compile(ACTOR_ID_PATTERN)
+_RUN_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 _ZEROS = bytes(ALIGNMENT)
 #: The dtypes a frame may hold, by their header names (all little-endian).
 _DTYPES = {
@@ -142,7 +172,9 @@ class Reason(enum.StrEnum):
     BAD_SIZE = "bad_size"  # byte count is not shape times item size
     BAD_SHAPE = "bad_shape"  # not the shape the receiver expects
     BAD_LAYOUT = "bad_layout"  # an array not where the canonical layout puts it, non-zero padding
+    NON_CANONICAL = "non_canonical"  # a duplicate key, key order, spacing, number form, \u
     NON_FINITE = "non_finite"  # NaN or inf where values must be finite
+    OUT_OF_RANGE = "out_of_range"  # an observation, action or reward beyond Limits
     NOT_UNIT_QUATERNION = "not_unit_quaternion"  # a Bingham slot off the unit sphere
     BAD_MANIFEST = "bad_manifest"  # a weights manifest that does not tile or does not match
     BAD_VALUE = "bad_value"  # a counter, flag, kind or statistic out of its range
@@ -159,19 +191,34 @@ class WireError(ValueError):
 
 @dataclass(frozen=True)
 class Limits:
-    """Size caps a receiver applies before parsing anything (bytes)."""
+    """What a receiver accepts: size caps (bytes), applied before parsing anything, and the
+    largest magnitude of a transition's observations, actions and rewards."""
 
     max_message_bytes: int = 64 * 2**20
     max_header_bytes: int = 2**20
+    max_abs_obs: float = 1e6
+    max_abs_action: float = 1e6
+    max_abs_reward: float = 1e6
 
     def __post_init__(self) -> None:
         if self.max_message_bytes < 1 or self.max_header_bytes < 1:
             raise ValueError(f"limits must be >= 1 byte, got {self}")
+        if not all(
+            b > 0 and math.isfinite(b)
+            for b in (self.max_abs_obs, self.max_abs_action, self.max_abs_reward)
+        ):
+            raise ValueError(f"value bounds must be finite and > 0, got {self}")
 
     @classmethod
     def from_config(cls, transport: TransportConfig) -> Limits:
-        """The caps of a run's ``transport`` section."""
-        return cls(transport.max_message_bytes, transport.max_header_bytes)
+        """The limits of a run's ``transport`` section."""
+        return cls(
+            transport.max_message_bytes,
+            transport.max_header_bytes,
+            transport.max_abs_obs,
+            transport.max_abs_action,
+            transport.max_abs_reward,
+        )
 
 
 @dataclass(frozen=True)
@@ -225,6 +272,8 @@ class _Array(_Header):
 class _TransitionsHeader(_Header):
     run_id: str
     actor_id: str
+    actor_start: int
+    first_seq: int
     seq: int
     policy_version: int
     incarnation: int
@@ -279,15 +328,37 @@ def _align(n: int) -> int:
     return -(-n // ALIGNMENT) * ALIGNMENT
 
 
-def _check_id(what: str, value: str) -> None:
+def _check_id(what: str, value: str, pattern: re.Pattern[str] = _ID) -> None:
     # fullmatch: with match, "$" would let a trailing newline through.
-    if not isinstance(value, str) or _ID.fullmatch(value) is None:
-        raise WireError(Reason.BAD_ACTOR_ID, f"{what} {value!r} does not match {ACTOR_ID_PATTERN}")
+    if not isinstance(value, str) or pattern.fullmatch(value) is None:
+        shown = value if not isinstance(value, str) or len(value) <= 80 else value[:80] + "..."
+        raise WireError(Reason.BAD_ACTOR_ID, f"{what} {shown!r} does not match {pattern.pattern}")
+
+
+def _check_actor(value: str) -> None:
+    _check_id("actor id", value)
+    if value in RESERVED_IDS:
+        raise WireError(Reason.BAD_ACTOR_ID, f"actor id {value!r} is reserved for the learner")
+
+
+def _header_bytes(header: Mapping[str, Any]) -> bytes:
+    """The canonical JSON of a header: compact, keys in the given order, floats by ``repr``,
+    non-ASCII as UTF-8; ValueError for a string that would need a ``\\u`` escape."""
+    text = json.dumps(header, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
+    if _has_escape(text):
+        raise ValueError("a header string holds a control character (it would need a \\u escape)")
+    return text.encode()
+
+
+def _has_escape(text: str) -> bool:
+    # In JSON as json.dumps writes it, a doubled backslash is an escaped backslash; any
+    # backslash-u left once those are gone starts an escape.
+    return "\\u" in text.replace("\\\\", "")
 
 
 def _encode(kind: Kind, run_id: str, fields: dict[str, Any], arrays: Mapping[str, Any]) -> bytes:
     """The frame of ``fields`` (JSON scalars) and ``arrays`` (numpy, in order)."""
-    _check_id("run id", run_id)
+    _check_id("run id", run_id, _RUN_ID)
     fields = {k: v for k, v in fields.items() if k != "schema_version"}
     entries = []
     blobs = []
@@ -307,17 +378,16 @@ def _encode(kind: Kind, run_id: str, fields: dict[str, Any], arrays: Mapping[str
              "nbytes": a.nbytes}
         )  # fmt: skip
         end = offset + a.nbytes
-    header = json.dumps(
-        {"run_id": run_id, **fields, "arrays": entries}, separators=(",", ":"), allow_nan=False
-    ).encode()
+    header = _header_bytes({"run_id": run_id, **fields, "arrays": entries})
     prefix = _PREFIX.pack(MAGIC, SCHEMA_VERSION, kind, len(header))
     start = _align(_PREFIX.size + len(header))
     return b"".join([prefix, header, _ZEROS[: start - _PREFIX.size - len(header)], *blobs])
 
 
 def encode_transitions(batch: TransitionBatch, run_id: str) -> bytes:
-    """The frame of ``batch`` (``WireError`` ``bad_actor_id`` if an id is not a key segment)."""
-    _check_id("actor id", batch.actor_id)
+    """The frame of ``batch`` (``WireError`` ``bad_actor_id`` if its id is not a key segment of
+    at most :data:`MAX_ID_LENGTH` characters, or is reserved)."""
+    _check_actor(batch.actor_id)
     return _encode(Kind.TRANSITIONS, run_id, batch.header(), batch.arrays())
 
 
@@ -327,8 +397,8 @@ def encode_weights(weights: Weights, run_id: str) -> bytes:
 
 
 def encode_episodes(report: EpisodeReport, run_id: str) -> bytes:
-    """The frame of an episode report."""
-    _check_id("actor id", report.actor_id)
+    """The frame of an episode report (its id checked as in :func:`encode_transitions`)."""
+    _check_actor(report.actor_id)
     return _encode(Kind.EPISODES, run_id, report.header(), report.arrays())
 
 
@@ -378,8 +448,9 @@ def _open(data: Any, kind: Kind, limits: Limits) -> tuple[memoryview, int, int]:
 
 
 def _parse(model: type[_Header], view: memoryview, hlen: int) -> Any:
+    raw = view[_PREFIX.size : _PREFIX.size + hlen].tobytes()
     try:
-        return model.model_validate_json(view[_PREFIX.size : _PREFIX.size + hlen].tobytes())
+        header = model.model_validate_json(raw)
     except ValidationError as err:
         e = err.errors(include_url=False)[0]
         where = ".".join(str(p) for p in e["loc"])
@@ -388,6 +459,36 @@ def _parse(model: type[_Header], view: memoryview, hlen: int) -> Any:
         if e["type"] == "extra_forbidden":
             raise WireError(Reason.UNEXPECTED_FIELD, f"header has unknown {where!r}") from None
         raise WireError(Reason.BAD_HEADER, f"{where or 'header'}: {e['msg']}") from None
+    # The model holds what a lenient reading kept (the last of duplicate keys, any order);
+    # the one encoding of that content must be the bytes that came.
+    try:
+        canonical = _header_bytes(header.model_dump(mode="json"))
+    except ValueError:
+        canonical = b""
+    if canonical != raw:
+        raise WireError(Reason.NON_CANONICAL, _why_not_canonical(raw))
+    return header
+
+
+def _why_not_canonical(raw: bytes) -> str:
+    """What makes a header that validated differ from its canonical bytes."""
+    duplicates: list[str] = []
+
+    def pairs(items: list[tuple[str, Any]]) -> dict[str, Any]:
+        keys = [k for k, _ in items]
+        duplicates.extend(k for k in keys if keys.count(k) > 1)
+        return dict(items)
+
+    text = raw.decode()  # the model's parser read it as UTF-8 already
+    json.loads(text, object_pairs_hook=pairs)  # parsed once already: depth and syntax are fine
+    if duplicates:
+        return f"the header names {duplicates[0]!r} twice"
+    if _has_escape(text):
+        return "the header holds a \\u escape (strings are UTF-8 without control characters)"
+    return (
+        "the header is not in its one encoding (compact JSON, keys in the encoder's order, "
+        "floats as repr writes them)"
+    )
 
 
 def _check_common(header: Any, run_id: str) -> None:
@@ -395,8 +496,11 @@ def _check_common(header: Any, run_id: str) -> None:
         raise WireError(Reason.WRONG_RUN, f"run {header.run_id!r}, this receiver is {run_id!r}")
 
 
-def _check_sender(what: str, got: str, key: str | None) -> None:
-    _check_id(what, got)
+def _check_sender(what: str, got: str, key: str | None, actor: bool = False) -> None:
+    if actor:
+        _check_actor(got)
+    else:
+        _check_id(what, got)
     if key is not None and got != key:
         raise WireError(Reason.BAD_ACTOR_ID, f"{what} {got!r} sent on the key of {key!r}")
 
@@ -442,6 +546,8 @@ def _arrays(
     gaps = [(_PREFIX.size + hlen, start)]
     for e in header.arrays:
         dtype, shape = expect[e.name]
+        if any(s < 0 for s in shape):
+            raise WireError(Reason.BAD_SHAPE, f"array {e.name!r} has a negative size: {shape}")
         if e.dtype != dtype:
             raise WireError(Reason.BAD_DTYPE, f"array {e.name!r} is {e.dtype}, must be {dtype}")
         if e.shape != shape:
@@ -484,6 +590,16 @@ def _finite(name: str, a: np.ndarray) -> None:
         raise WireError(Reason.NON_FINITE, f"array {name!r} holds NaN or inf")
 
 
+def _bounded(name: str, a: np.ndarray, bound: float) -> None:
+    """``|a| <= bound`` everywhere (``a`` is finite already)."""
+    largest = float(np.abs(a).max()) if a.size else 0.0
+    if largest > bound:
+        raise WireError(
+            Reason.OUT_OF_RANGE,
+            f"array {name!r} holds |x| up to {largest:.3g}, over the bound {bound:g}",
+        )
+
+
 def _flags(name: str, a: np.ndarray) -> None:
     # A bool byte other than 0 or 1 is truthy but compares unequal to True.
     if a.size and a.view(np.uint8).max() > 1:
@@ -514,6 +630,51 @@ _SAC_NAMES = (*_SAC_ARRAYS, *_EPISODE_ARRAYS)
 _PPO_NAMES = (*_SAC_ARRAYS, "log_prob", "value", *_EPISODE_ARRAYS)
 
 
+@dataclass(frozen=True)
+class TransitionHead:
+    """The header of a transitions frame that passed every check up to its counters (see
+    :func:`peek_transitions`): who sent it and where it stands in the sender's stream."""
+
+    actor_id: str
+    actor_start: int
+    first_seq: int
+    seq: int
+    policy_version: int
+    incarnation: int
+
+
+def _open_transitions(
+    data: bytes | memoryview, run_id: str, limits: Limits, actor_id: str | None
+) -> tuple[memoryview, int, int, _TransitionsHeader]:
+    view, hlen, start = _open(data, Kind.TRANSITIONS, limits)
+    h: _TransitionsHeader = _parse(_TransitionsHeader, view, hlen)
+    _check_common(h, run_id)
+    _check_sender("actor id", h.actor_id, actor_id, actor=True)
+    if not 0 <= h.actor_start <= MAX_ACTOR_START:
+        raise WireError(
+            Reason.BAD_VALUE, f"actor_start must be in [0, 2**53 - 1], got {h.actor_start}"
+        )
+    _check_counter("first_seq", h.first_seq, 0)
+    _check_counter("seq", h.seq, h.first_seq)
+    _check_counter("policy_version", h.policy_version, -1)
+    _check_counter("incarnation", h.incarnation, 0)
+    return view, hlen, start, h
+
+
+def peek_transitions(
+    data: bytes | memoryview,
+    run_id: str,
+    limits: Limits = Limits(),
+    actor_id: str | None = None,
+) -> TransitionHead:
+    """The header of a transitions frame, checked as :func:`decode_transitions` checks it up to
+    its counters (the same reasons, in the same order); its arrays are not looked at."""
+    _, _, _, h = _open_transitions(data, run_id, limits, actor_id)
+    return TransitionHead(
+        h.actor_id, h.actor_start, h.first_seq, h.seq, h.policy_version, h.incarnation
+    )
+
+
 def decode_transitions(
     data: bytes | memoryview,
     run_id: str,
@@ -527,13 +688,7 @@ def decode_transitions(
     checked); the header's must equal it. The arrays are read-only views of
     ``data`` (keep ``data`` alive and unchanged while they are used).
     """
-    view, hlen, start = _open(data, Kind.TRANSITIONS, limits)
-    h: _TransitionsHeader = _parse(_TransitionsHeader, view, hlen)
-    _check_common(h, run_id)
-    _check_sender("actor id", h.actor_id, actor_id)
-    _check_counter("seq", h.seq, 0)
-    _check_counter("policy_version", h.policy_version, -1)
-    _check_counter("incarnation", h.incarnation, 0)
+    view, hlen, start, h = _open_transitions(data, run_id, limits, actor_id)
     entries = _entries(h, _PPO_NAMES if spec.ppo else _SAC_NAMES)
     reward = entries["reward"].shape
     if len(reward) != 2 or min(reward) < 1:
@@ -561,6 +716,10 @@ def decode_transitions(
     if spec.ppo:
         _finite("log_prob", a["log_prob"])
         _finite("value", a["value"])
+    _bounded("obs", a["obs"], limits.max_abs_obs)
+    _bounded("next_obs", a["next_obs"], limits.max_abs_obs)
+    _bounded("action", a["action"], limits.max_abs_action)
+    _bounded("reward", a["reward"], limits.max_abs_reward)
     _flags("terminated", a["terminated"])
     _flags("truncated", a["truncated"])
     _lengths("episode_length", a["episode_length"])
@@ -581,6 +740,8 @@ def decode_transitions(
         policy_version=h.policy_version,
         seq=h.seq,
         incarnation=h.incarnation,
+        actor_start=h.actor_start,
+        first_seq=h.first_seq,
         log_prob=a.get("log_prob"),
         value=a.get("value"),
         **{name: a[name] for name in (*_SAC_ARRAYS, *_EPISODE_ARRAYS)},
@@ -669,7 +830,7 @@ def decode_episodes(
     view, hlen, start = _open(data, Kind.EPISODES, limits)
     h: _EpisodesHeader = _parse(_EpisodesHeader, view, hlen)
     _check_common(h, run_id)
-    _check_sender("actor id", h.actor_id, actor_id)
+    _check_sender("actor id", h.actor_id, actor_id, actor=True)
     if h.kind not in ("train", "eval"):
         raise WireError(Reason.BAD_VALUE, f"kind must be 'train' or 'eval', got {h.kind!r}")
     _check_counter("step", h.step, 0)

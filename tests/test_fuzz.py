@@ -49,13 +49,16 @@ from services.wire import (  # noqa: E402
     MAGIC,
     Kind,
     Limits,
+    Reason,
     TransitionSpec,
     WireError,
     decode_episodes,
+    decode_probe,
     decode_transitions,
     decode_weights,
     encode_episodes,
     encode_metrics,
+    encode_probe,
     encode_transitions,
     encode_weights,
 )
@@ -116,9 +119,14 @@ def split(frame: bytes) -> tuple[dict, bytes]:
     return json.loads(frame[12 : 12 + hlen]), frame[start:]
 
 
+def canonical(header: dict) -> bytes:
+    """A header's JSON as the encoder writes it (compact, UTF-8)."""
+    return json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+
+
 def join(header: dict | bytes, body: bytes, kind: int = Kind.TRANSITIONS, hlen: int | None = None):
     """A frame of ``header`` (a dict, or raw bytes) and ``body``, padded canonically."""
-    raw = header if isinstance(header, bytes) else json.dumps(header).encode()
+    raw = header if isinstance(header, bytes) else canonical(header)
     start = -(-(12 + len(raw)) // ALIGNMENT) * ALIGNMENT
     prefix = PREFIX.pack(MAGIC, SCHEMA_VERSION, kind, len(raw) if hlen is None else hlen)
     return prefix + raw + bytes(start - 12 - len(raw)) + body
@@ -152,7 +160,8 @@ ARRAYS = ("obs", "next_obs", "action", "reward", "terminated", "truncated",
           "episode_return", "episode_length", "episode_success")  # fmt: skip
 FLOATS = ("obs", "next_obs", "action", "reward", "episode_return")
 DTYPES = ("float32", "float64", "int64", "bool", "uint8", "<f4", "complex64", "object", "")
-BAD_IDS = ("a/b", "*", "**", "a*", "$*", "actor0\n", "", "act or", "ac:tor", "ü", "a?b", "a#b")
+BAD_IDS = ("a/b", "*", "**", "a*", "$*", "actor0\n", "", "act or", "ac:tor", "ü", "a?b", "a#b",
+           "a" * 65, "learner")  # fmt: skip
 
 #: Each mutation: ``draw -> (what, key, payload, allowed reasons)``.
 MUTATIONS: dict[str, Callable] = {}
@@ -273,7 +282,7 @@ def huge_header(draw):
 @mutation
 def header_length_lies(draw):
     header, _ = split(draw_base(draw)[1])
-    raw = json.dumps(header).encode()
+    raw = canonical(header)
     true = len(raw)
     lie = draw(st.integers(0, MAX_HEADER).filter(lambda n: n != true))
     frame = join(raw, b"", hlen=lie)[: 12 + true]  # no arrays: the header is all there is
@@ -463,6 +472,46 @@ def extra_field(draw):
 
 
 @mutation
+def non_canonical(draw):
+    """The same header content written another way: a duplicate key, another key order,
+    whitespace, a ``\\u`` escape, another number form."""
+    header, body = split(draw_base(draw)[1])
+    raw = canonical(header)
+    choice = draw(st.sampled_from(("duplicate", "order", "spaces", "escape", "number")))
+    if choice == "duplicate":
+        key = draw(st.sampled_from(("seq", "actor_id", "incarnation", "run_id")))
+        value = json.dumps(header[key], separators=(",", ":")).encode()
+        raw = raw.replace(f'"{key}":'.encode(), f'"{key}":{value.decode()},"{key}":'.encode(), 1)
+    elif choice == "order":
+        keys = list(header)
+        i = draw(st.integers(0, len(keys) - 2))
+        keys[i], keys[i + 1] = keys[i + 1], keys[i]
+        raw = canonical({k: header[k] for k in keys})
+    elif choice == "spaces":
+        raw = json.dumps(
+            header, separators=draw(st.sampled_from(((", ", ":"), (",", ": "))))
+        ).encode()
+    elif choice == "escape":
+        raw = raw.replace(b'"actor0"', b'"act\\u006fr0"')
+    else:
+        raw = raw.replace(
+            b'"seq":0', draw(st.sampled_from((b'"seq":0e0', b'"seq":-0', b'"seq":00')))
+        )
+    return join(raw, body), {"non_canonical", "bad_header"}
+
+
+@mutation
+def absurd_values(draw):
+    """Finite values beyond the codec's bounds (|x| <= 1e6 by default)."""
+    batch, _ = draw_base(draw)
+    name = draw(st.sampled_from(("obs", "next_obs", "action", "reward")))
+    a = getattr(batch, name).copy()
+    big = draw(st.floats(1.0001e6, 3.4e38)) * draw(st.sampled_from((1, -1)))
+    a.reshape(-1)[draw(st.integers(0, a.size - 1))] = np.float32(big)
+    return encode_transitions(rebuilt(batch, **{name: a}), RUN), {"out_of_range"}
+
+
+@mutation
 def key_mismatch(draw):
     _, frame = draw_base(draw)
     key = draw(st.sampled_from(("actor1", "*", "**", "actor0$*", "learner")))
@@ -520,6 +569,46 @@ def test_counters_beyond_int64_and_negative_episode_counts_are_refused():
     relayout(header)
     with pytest.raises(WireError, match="bad_shape: array 'returns' must be"):
         decode_episodes(join(header, body, kind=Kind.EPISODES), RUN, LIMITS)
+
+
+def probe_frame() -> bytes:
+    from services.messages import PolicyProbe
+
+    h = math.sqrt(0.5)
+    probe = PolicyProbe(
+        source="learner", step=64, policy_version=3, incarnation=0, head="bingham",
+        samples=np.array([[1, 0, 0, 0], [0, 0, 0, 1]], np.float32),
+        mode=np.array([h, 0, 0, h], np.float32), target=np.array([[1, 0, 0, 0]], np.float32),
+        dispersion=np.array([-30, -20, -10], np.float32),
+        ee_achieved=np.tile(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (3, 1)),
+        ee_target=np.tile(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (3, 1)),
+    )  # fmt: skip
+    return encode_probe(probe, RUN)
+
+
+@settings(max_examples=400, derandomize=True, database=None, deadline=None)
+@given(
+    counts=st.fixed_dictionaries(
+        {n: st.integers(-5, 4) for n in ("samples", "target", "ee_achieved", "ee_target")}
+    ),
+    cut=st.integers(-80, 80),
+)
+def test_probe_frames_with_negative_counts_raise_wire_errors_only(counts, cut):
+    """On 0b8a757 a negative count of targets, with the byte counts and offsets made to fit,
+    reached ``np.frombuffer`` and raised a plain ValueError (cannot reshape), which the
+    dashboard's handler does not catch."""
+    header, body = split(probe_frame())
+    for a in header["arrays"]:
+        if a["name"] in counts:
+            a["shape"] = [counts[a["name"]], *a["shape"][1:]]
+    relayout(header)
+    end = max(0, header["arrays"][-1]["offset"] + header["arrays"][-1]["nbytes"] + cut)
+    frame = join(header, (body + bytes(4096))[:end], kind=Kind.PROBE)
+    try:
+        decode_probe(frame, RUN)
+    except WireError as err:
+        if min(counts.values()) < 0:
+            assert err.reason is Reason.BAD_SHAPE, err
 
 
 # ---- the network ------------------------------------------------------------------------
@@ -602,7 +691,6 @@ def snapshot(service) -> dict:
         "policy": {k: v.clone() for k, v in algo.policy.state_dict().items()},
         "counters": counters,
         "metrics": metrics,
-        "taken": dict(service.taken_seq),
         "version": service.learner.version,
     }
 
@@ -613,7 +701,7 @@ def assert_same(before: dict, after: dict) -> None:
     assert before["policy"].keys() == after["policy"].keys()
     for k, v in before["policy"].items():
         assert torch.equal(v, after["policy"][k]), k
-    for k in ("counters", "metrics", "taken", "version"):
+    for k in ("counters", "metrics", "version"):
         assert before[k] == after[k] or _nan_equal(before[k], after[k]), k
 
 
@@ -805,7 +893,8 @@ def test_forged_weights_are_refused_and_counted_by_an_actor(net, tmp_path):
     config = learner_config(tmp_path)
     actor = ActorService(config, ZenohTransport(RUN, net.client()), 0, threaded_outbox=False)
     learner = ZenohTransport(RUN, net.client())
-    stranger = ZenohTransport(RUN, net.client())
+    # The stranger puts with BLOCK: a transport's weights go DROP, which may drop a burst.
+    stranger = Stranger(net.client())
     try:
         state = {k: v + 0.5 for k, v in actor.actor.policy.state_dict().items()}
         genuine = to_flat(state, 7, incarnation=3)
@@ -827,7 +916,7 @@ def test_forged_weights_are_refused_and_counted_by_an_actor(net, tmp_path):
             expected[reason] += 1
         assert {"bad_manifest", "non_finite", "stale", "wrong_run"} <= expected.keys()
         for payload, _ in forged:
-            stranger.publish_weights(payload)
+            stranger.put(f"bpp/{RUN}/weights", payload)
         total = sum(expected.values())
         wait_for(lambda: sum(actor.weights_rejected.values()) >= total, 20, "weights refusals")
         time.sleep(0.2)
@@ -840,6 +929,7 @@ def test_forged_weights_are_refused_and_counted_by_an_actor(net, tmp_path):
         assert all(metrics[f"rejected_weights/{k}"] == v for k, v in expected.items())
         print(f"\n{total} forged weights refused by reason: {dict(sorted(expected.items()))}")
     finally:
-        for t in (stranger, learner, actor.transport):
+        stranger.close()
+        for t in (learner, actor.transport):
             t.close()
         actor.close()

@@ -247,7 +247,10 @@ class Frame:
         return cls(magic, version, kind, json.loads(frame[12 : 12 + hlen]), frame[start:])
 
     def bytes(self, raw_header: bytes | None = None) -> bytes:
-        header = json.dumps(self.header).encode() if raw_header is None else raw_header
+        if raw_header is None:  # canonical JSON, as the encoder writes it
+            header = json.dumps(self.header, separators=(",", ":"), ensure_ascii=False).encode()
+        else:
+            header = raw_header
         prefix = struct.pack("<4sHHI", self.magic, self.version, self.kind, len(header))
         pad = -(12 + len(header)) % 64
         return prefix + header + bytes(pad) + self.region
@@ -347,6 +350,22 @@ BAD_ROTATION[1, 2, :4] *= 1.0015
 GOOD_ROTATION = make_batch(SMALL).action.copy()
 GOOD_ROTATION[1, 2, :4] *= 1.0009
 NAN_VALUE = make_batch(SMALL_PPO, value=np.full((4, 3), np.nan, np.float32))
+
+
+def _raw(frame: bytes) -> bytes:
+    return frame[12 : 12 + struct.unpack_from("<I", frame, 8)[0]]
+
+
+_SAC_HEADER = json.loads(_raw(SAC_FRAME))
+#: Headers that hold the same content as SAC_FRAME's, written another way.
+SPACED = json.dumps(_SAC_HEADER).encode()  # json.dumps' default ", " and ": "
+REORDERED = json.dumps(
+    {"actor_id": _SAC_HEADER["actor_id"], **_SAC_HEADER}, separators=(",", ":")
+).encode()
+DUPLICATED = _raw(SAC_FRAME).replace(b'"seq":11,', b'"seq":10,"seq":11,')
+ESCAPED = _raw(SAC_FRAME).replace(ACTOR.encode(), b"run-1-\\u0061ctor0")  # "a" as \u0061
+INT_WALL_TIME = _raw(METRICS_FRAME).replace(b'"wall_time":1800000000.0', b'"wall_time":1800000000')
+METRIC_TWICE = _raw(METRICS_FRAME).replace(b'"sps":1200.0', b'"sps":1.0,"sps":1200.0')
 AN_ARRAY = {"name": "x", "dtype": "float32", "shape": [0], "offset": 0, "nbytes": 0}
 SWAPPED = (TensorSpec("a", (3, 2), 0), TensorSpec("b", (4,), 6))
 
@@ -399,6 +418,10 @@ CASES: list[tuple[Reason, str, Callable[[], object]]] = [
     (Reason.BAD_ACTOR_ID, "newline", transitions(head(SAC_FRAME, actor_id=ACTOR + "\n"))),
     (Reason.BAD_ACTOR_ID, "not-the-key", transitions(SAC_FRAME, actor_id="run-1-actor1")),
     (Reason.BAD_ACTOR_ID, "episodes-key", episodes(EPISODES_FRAME, actor_id="x")),
+    (Reason.BAD_ACTOR_ID, "too-long", transitions(head(SAC_FRAME, actor_id="a" * 65))),
+    (Reason.BAD_ACTOR_ID, "reserved", transitions(head(SAC_FRAME, actor_id="learner"))),
+    (Reason.BAD_ACTOR_ID, "reserved-eval", episodes(head(EPISODES_FRAME, actor_id="learner"))),
+    (Reason.BAD_ACTOR_ID, "long-source", metrics(head(METRICS_FRAME, source="s" * 65))),
     (Reason.BAD_ACTOR_ID, "metrics-source", metrics(METRICS_FRAME, source="actor3")),
     (Reason.BAD_DTYPE, "float64-reward", transitions(entry(SAC_FRAME, "reward", dtype="float64"))),
     (Reason.BAD_DTYPE, "unknown", transitions(entry(SAC_FRAME, "obs", dtype="object"))),
@@ -419,6 +442,22 @@ CASES: list[tuple[Reason, str, Callable[[], object]]] = [
     (Reason.BAD_LAYOUT, "offset", transitions(entry(SAC_FRAME, "obs", offset=64))),
     (Reason.BAD_LAYOUT, "overlap", transitions(entry(SAC_FRAME, "next_obs", offset=0))),
     (Reason.BAD_LAYOUT, "padding", transitions(nonzero_padding(SAC_FRAME))),
+    (Reason.NON_CANONICAL, "spaces", transitions(raw_header(SAC_FRAME, SPACED))),
+    (Reason.NON_CANONICAL, "key-order", transitions(raw_header(SAC_FRAME, REORDERED))),
+    (Reason.NON_CANONICAL, "duplicate-key", transitions(raw_header(SAC_FRAME, DUPLICATED))),
+    (Reason.NON_CANONICAL, "u-escape", transitions(raw_header(SAC_FRAME, ESCAPED))),
+    (Reason.NON_CANONICAL, "int-float", metrics(raw_header(METRICS_FRAME, INT_WALL_TIME))),
+    (Reason.NON_CANONICAL, "metric-twice", metrics(raw_header(METRICS_FRAME, METRIC_TWICE))),
+    (Reason.OUT_OF_RANGE, "reward", transitions(batch_with("reward", 3e38))),
+    (Reason.OUT_OF_RANGE, "obs", transitions(batch_with("obs", -2e6))),
+    (Reason.OUT_OF_RANGE, "next-obs", transitions(batch_with("next_obs", 1e7))),
+    (
+        Reason.OUT_OF_RANGE,
+        "action",
+        transitions(
+            batch_with("action", 5.0, PICK), PICK, limits=Limits(2**26, 2**20, max_abs_action=4.0)
+        ),
+    ),
     (Reason.NON_FINITE, "obs-nan", transitions(batch_with("obs", np.nan))),
     (Reason.NON_FINITE, "next-obs-inf", transitions(batch_with("next_obs", -np.inf))),
     (Reason.NON_FINITE, "reward", transitions(batch_with("reward", np.nan))),
@@ -454,6 +493,8 @@ CASES: list[tuple[Reason, str, Callable[[], object]]] = [
     (Reason.BAD_MANIFEST, "twice", weights(manifest(WEIGHTS_FRAME, 1, name="a"))),
     (Reason.BAD_MANIFEST, "negative", weights(manifest(WEIGHTS_FRAME, 1, shape=[-4, -1]))),
     (Reason.BAD_VALUE, "seq", transitions(head(SAC_FRAME, seq=-1))),
+    (Reason.BAD_VALUE, "seq-before-first", transitions(head(SAC_FRAME, first_seq=12))),
+    (Reason.BAD_VALUE, "actor-start", transitions(head(SAC_FRAME, actor_start=2**53))),
     (Reason.BAD_VALUE, "policy-version", transitions(head(SAC_FRAME, policy_version=-2))),
     (Reason.BAD_VALUE, "incarnation", transitions(head(SAC_FRAME, incarnation=-1))),
     (Reason.BAD_VALUE, "weights-version", weights(head(WEIGHTS_FRAME, version=-1))),
