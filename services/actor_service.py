@@ -13,6 +13,10 @@ never blocks on the learner, with one exception that is the definition of
 PPO: once it has sent ``ppo.max_policy_lag + 1`` rollout segments with
 version ``v`` (one, for synchronous PPO) it waits for a newer version
 before collecting again, since the learner could not use more data of ``v``.
+The learner's weights are put with ``CongestionControl.DROP`` (a reader that
+stops must not stall the learner), so an actor that was slow may miss one:
+while it waits for newer weights, and whenever none came for
+``actor.weights_poll_s``, it asks ``weights/latest`` again.
 
 **Without a learner.** The actor watches the learner's liveliness token
 (``bpp/<run>/alive/learner/*``). While none is alive, after one was, it keeps
@@ -20,8 +24,12 @@ stepping but drops each transition batch instead of sending it, counted in
 ``dropped/no_learner``; the batches keep their sequence numbers, so the next
 learner counts them as gaps too. Its memory stays what it was: nothing
 queues. It goes on sending as soon as a learner is back, and swaps in that
-learner's weights when they arrive. (PPO actors wait for newer weights
-after ``max_policy_lag + 1`` segments, as always.)
+learner's weights when they arrive: each start of a learner has an
+incarnation no earlier start of the run had, so its weights supersede the
+old ones even when its version counter went back. (PPO actors wait for
+newer weights after ``max_policy_lag + 1`` segments, as always.) This needs
+the actor's role to be allowed to watch ``alive/**``; where the router's
+access control denies it, the actor never sees the learner go.
 
 **A failing env.** An env whose step raises is rebuilt, its episode in
 flight dropped and the batch in progress discarded (``env_failures``,
@@ -32,9 +40,22 @@ flight dropped and the batch in progress discarded (``env_failures``,
 counts transitions across all actors, as one SB3 process counts its own.
 
 **Identity.** Actor ``I`` sends as ``actor<I>`` on
-``bpp/<run>/transitions/actor<I>``, numbers its batches ``seq = 0, 1, ...``,
-and draws its policy noise from its own torch generator, seeded from
-``(seed, I)``, so two actors of one run never produce the same stream.
+``bpp/<run>/transitions/actor<I>``, numbers its batches ``seq = 0, 1, ...``
+(``first_seq = 0``) under an ``actor_start`` drawn at random when the process
+starts, and draws its policy noise from its own torch generator, seeded from
+``(seed, I)``, so two actors of one run never produce the same stream. A
+restarted actor has a new ``actor_start``: the learner sees a new stream
+beginning at 0, not a replay.
+
+**Pacing** (``actor.max_unconsumed``). The learner acknowledges on
+``bpp/<run>/acks/<actor>``, to each actor alone, the last batch it took from
+that actor's stream; the actor waits while more than ``max_unconsumed`` of
+its batches are not yet taken by a learner that acknowledged within 2 s.
+
+**A broken session.** If the outbox's put raises a ``BaseException`` (a
+Zenoh panic), the outbox logs it and stops, and :meth:`ActorService.run`
+raises :class:`OutboxFailedError`: the process ends with an error, and
+``bpp launch`` (or the container runtime) restarts it.
 
 **Evaluation** (``--eval``): instead of training data, the actor runs the
 mode action on ``eval_episodes`` episodes with each newer version (at most
@@ -46,6 +67,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import secrets
 import threading
 import time
 from typing import Any
@@ -58,6 +80,7 @@ from services.config import RunConfig
 from services.messages import EpisodeReport, MetricsReport, TransitionBatch, Weights
 from services.transport import Outbox, Transport
 from services.wire import (
+    MAX_ACTOR_START,
     Limits,
     WireError,
     decode_metrics,
@@ -67,16 +90,24 @@ from services.wire import (
     encode_transitions,
 )
 
-__all__ = ["ActorService", "actor_name"]
+__all__ = ["ActorService", "OutboxFailedError", "actor_name"]
 
 _log = logging.getLogger(__name__)
 
 
+class OutboxFailedError(RuntimeError):
+    """The actor's outbox stopped: its session raised a panic (see :class:`Outbox`)."""
+
+
 def actor_name(index: int) -> str:
-    """The id actor ``index`` sends as: ``actor<index>`` (a Zenoh key segment)."""
+    """The id actor ``index`` sends as: ``actor<index>`` (a Zenoh key segment of at most
+    :data:`services.wire.MAX_ID_LENGTH` characters, so ``index < 10**59``)."""
     if index < 0:
         raise ValueError(f"actor index must be >= 0, got {index}")
-    return f"actor{index}"
+    name = f"actor{index}"
+    if len(name) > 64:
+        raise ValueError(f"actor index {index} gives an id of over 64 characters")
+    return name
 
 
 class ActorService:
@@ -92,6 +123,7 @@ class ActorService:
         steps_per_batch: vector steps per batch; default ``actor.steps_per_batch``
             (PPO: ``ppo.n_steps``).
         envs: environments to own instead of building ``config.env`` (tests).
+        actor_start: this process's stream id (default: drawn at random, below 2**53).
     """
 
     def __init__(
@@ -103,6 +135,7 @@ class ActorService:
         threaded_outbox: bool = True,
         steps_per_batch: int | None = None,
         envs: Any = None,
+        actor_start: int | None = None,
     ) -> None:
         self.config = config
         self.transport = transport
@@ -123,6 +156,9 @@ class ActorService:
             steps_per_batch = config.ppo.n_steps if ppo else config.actor.steps_per_batch
         self.steps_per_batch = steps_per_batch
         self.seq = 0
+        self.actor_start = (
+            secrets.randbelow(MAX_ACTOR_START + 1) if actor_start is None else actor_start
+        )
         # PPO: how many segments went out with the weights in use.
         self.sent: tuple[tuple[int, int], int] = ((-1, -1), 0)
         self.weights_rejected: dict[str, int] = {}
@@ -139,9 +175,11 @@ class ActorService:
         self.learners: set[str] = set()  # learner tokens alive
         self.learner_gone = False  # a learner left and none is alive
         self.dropped_no_learner = 0
+        self.weights_polls = 0
+        self._weights_at = time.monotonic()  # when weights last came, or were last asked for
         transport.subscribe_weights(self._on_weights)
         if config.actor.max_unconsumed is not None:
-            transport.subscribe("acks", self._on_acks)
+            transport.subscribe("acks", self._on_acks, source=self.name)
         transport.watch_alive(self._on_alive)
         transport.declare_alive("actor", self.name)
 
@@ -168,6 +206,7 @@ class ActorService:
         with self._lock:
             if self._latest is None or weights.stamp > self._latest.stamp:
                 self._latest = weights
+            self._weights_at = time.monotonic()
         self._arrived.set()
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
@@ -191,15 +230,18 @@ class ActorService:
             _log.info("%s: learner %s is back; sending again", self.name, ident)
 
     def _on_acks(self, source: str, payload: bytes) -> None:
+        """Our acknowledgement: ``{"seq", "start"}``, the last batch taken from the stream
+        ``start`` (-1 and -1: none yet). One of another stream (our predecessor's) only
+        says that the learner is alive."""
         try:
-            report = decode_metrics(payload, self.config.run_id, self.limits, source=source)
+            report = decode_metrics(payload, self.config.run_id, self.limits, source=self.name)
         except WireError as err:
-            _log.warning("%s: rejected acknowledgements: %s", self.name, err)
+            _log.warning("%s: rejected an acknowledgement: %s", self.name, err)
             return
-        seq = report.values.get(self.name)
+        seq, start = report.values.get("seq"), report.values.get("start")
         with self._lock:
             self._acked_at = time.monotonic()
-            if seq is not None:
+            if seq is not None and start == self.actor_start and math.isfinite(seq):
                 self.acked = int(seq)
 
     def wait_for_learner(self, stop: Any, ack_timeout_s: float = 2.0) -> None:
@@ -286,17 +328,40 @@ class ActorService:
             and count > self.config.ppo.max_policy_lag
         )
 
+    def poll_weights(self, timeout_s: float = 0.5) -> bool:
+        """Ask ``weights/latest`` if no weights came for ``actor.weights_poll_s`` (a publish
+        dropped while this actor was slow to read); True if newer ones came of it."""
+        with self._lock:
+            due = time.monotonic() - self._weights_at >= self.config.actor.weights_poll_s
+            gone = self.learner_gone
+            if due:
+                self._weights_at = time.monotonic()
+        if not due or gone:
+            return False
+        self.weights_polls += 1
+        payload = self.transport.fetch_weights(timeout_s=timeout_s)
+        if payload is not None:
+            self._on_weights(payload)
+        return self._apply_newest()
+
     def step(self) -> TransitionBatch | None:
         """Swap in newer weights, then collect and send one batch; None if it must wait."""
         self._apply_newest()
         if self.must_wait():
+            self.poll_weights()
             return None
         warmup = self.warmup and self.actor.version <= 0
         with torch.random.fork_rng(devices=[]):
             torch.set_rng_state(self.generator.get_state())
             batch = self.actor.collect(self.steps_per_batch, warmup=warmup)
             self.generator.set_state(torch.get_rng_state())
-        batch = dataclasses.replace(batch, seq=self.seq, incarnation=self.actor.incarnation)
+        batch = dataclasses.replace(
+            batch,
+            seq=self.seq,
+            incarnation=self.actor.incarnation,
+            actor_start=self.actor_start,
+            first_seq=0,
+        )
         self.seq += 1
         with self._lock:
             gone = self.learner_gone
@@ -361,6 +426,7 @@ class ActorService:
             "incarnation": float(self.actor.incarnation),
             "batches_sent": float(self.seq),
             "weights_loaded": float(self.weights_loaded),
+            "weights_polls": float(self.weights_polls),
             "paced_s": self.paced_s,
             "dropped/no_learner": float(self.dropped_no_learner),
             "env_failures": float(self.actor.group.failures),
@@ -372,6 +438,7 @@ class ActorService:
                 self.outbox.dropped_by_channel.get("transitions", 0)
             )
             out["outbox_len"] = float(len(self.outbox))
+            out["outbox_failures"] = float(self.outbox.failures)
         with self._lock:
             for reason, count in self.weights_rejected.items():
                 out[f"rejected_weights/{reason}"] = float(count)
@@ -389,8 +456,18 @@ class ActorService:
         self._send("metrics", encode_metrics(report, self.config.run_id))
 
     # ---- the process loop -----------------------------------------------------------
+    def _check_outbox(self) -> None:
+        if self.outbox is not None and self.outbox.failure is not None:
+            err = self.outbox.failure
+            raise OutboxFailedError(
+                f"{self.name}: the outbox stopped after a put raised {type(err).__name__}: {err}"
+            )
+
     def run(self, stop: threading.Event, eval_group: Any = None) -> None:
-        """Until ``stop``: wait for weights, then produce (or evaluate) and publish."""
+        """Until ``stop``: wait for weights, then produce (or evaluate) and publish.
+
+        Raises :class:`OutboxFailedError` once the outbox has stopped (the process must end
+        and be restarted)."""
         if not self.wait_for_weights(stop):
             return
         _log.info(
@@ -401,6 +478,7 @@ class ActorService:
         metrics_every = self.config.learner.metrics_every_s
         last_eval = -1e9
         while not stop.is_set():
+            self._check_outbox()
             if self.evaluation:
                 now = time.monotonic()
                 if now - last_eval >= self.config.actor.eval_interval_s and self.evaluate_newest(
@@ -413,6 +491,8 @@ class ActorService:
                 self.wait_for_learner(stop)
                 if self.step() is None:
                     stop.wait(0.002)  # PPO: newer weights are on their way
+                else:
+                    self.poll_weights()
             self.publish_metrics(metrics_every)
         self.publish_metrics(0.0)  # the final counts, for whoever keeps the books
 

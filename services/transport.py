@@ -3,13 +3,13 @@
 A :class:`Transport` moves frames made by :mod:`services.wire` on the keys of
 one run (``<run>`` is the run id)::
 
-    bpp/<run>/transitions/<actor>   actor -> learner       transition batches
-    bpp/<run>/episodes/<actor>      actor -> learner, UI   finished training episodes
-    bpp/<run>/eval/<actor>          actor -> learner, UI   evaluation episodes
-    bpp/<run>/metrics/<source>      any -> UI              scalar metrics
-    bpp/<run>/probe/<source>        learner -> UI          the policy's rotation distribution
-    bpp/<run>/acks/learner          learner -> actors      the last batch taken from each actor
-    bpp/<run>/weights               learner -> actors      every published version
+    bpp/<run>/transitions/<actor>   actor -> learner       transition batches            BLOCK
+    bpp/<run>/episodes/<actor>      actor -> learner, UI   finished training episodes    BLOCK
+    bpp/<run>/eval/<actor>          actor -> learner, UI   evaluation episodes           BLOCK
+    bpp/<run>/metrics/<source>      any -> UI              scalar metrics                DROP
+    bpp/<run>/probe/<source>        learner -> UI          the policy's rotation dist.   DROP
+    bpp/<run>/acks/<actor>          learner -> that actor  the last batch taken from it  DROP
+    bpp/<run>/weights               learner -> actors      every published version       DROP
     bpp/<run>/weights/latest        queryable (learner)    the newest version, for joiners
     bpp/<run>/alive/<role>/<id>     liveliness tokens      who is running
 
@@ -22,14 +22,21 @@ Subscription handlers run on the transport's own thread (Zenoh's) and must
 be quick: the learner decodes there and queues, the actor keeps only the
 newest weights. A transport never pickles; it does not look inside frames.
 
-**Nothing is dropped silently.** Zenoh's default congestion control drops
-puts under load without a word. Here every put blocks inside Zenoh (the
-``BLOCK`` policy), and the actor never calls put on its own thread: it hands
-frames to an :class:`Outbox`, a bounded queue drained by a sender thread,
-which drops the *oldest* frame when full and counts it. Together with the
-per-actor sequence numbers in every batch (:mod:`services.wire`), each batch
-is either received, counted as dropped by its sender, or counted as lost
-(a gap) by the learner.
+**Congestion control** (the last column). A Zenoh router queues what it
+forwards to each subscriber; when a subscriber stops reading (SIGSTOP, a long
+env step, a hung process) that queue fills. A ``BLOCK`` put towards it then
+waits inside Zenoh, about 5 s at a time, and a ``DROP`` put is dropped for
+that subscriber alone. So what the next frame supersedes (weights, acks,
+metrics, probes, and the replies of ``weights/latest``) goes ``DROP``: no
+reader can stall the learner's loop, and a reader that fell behind fetches
+the newest weights from ``weights/latest`` (an actor does so when no weights
+came for ``actor.weights_poll_s``). Transitions and episodes go ``BLOCK``, so
+that Zenoh never drops a batch silently. The actor never calls put on its own
+thread: it hands frames to an :class:`Outbox`, a bounded queue drained by a
+sender thread, which drops the *oldest* frame when full and counts it.
+Together with the per-actor sequence numbers in every batch
+(:mod:`services.wire`), each batch is either received, counted as dropped by
+its sender, or counted as lost (a gap) by the learner.
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ from services.config import TransportConfig
 
 __all__ = [
     "CHANNELS",
+    "SUPERSEDED",
     "AliveHandler",
     "FrameHandler",
     "InProcessHub",
@@ -62,8 +70,11 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-#: Channels that carry frames from many sources, one key segment per source.
+#: Channels that carry frames from many sources, one key segment per source (for acks: per
+#: recipient).
 CHANNELS = ("transitions", "episodes", "eval", "metrics", "acks", "probe")
+#: Channels whose frames the next one supersedes: put with ``CongestionControl.DROP``.
+SUPERSEDED = frozenset({"metrics", "acks", "probe"})
 
 #: ``handler(source, payload)``: ``source`` is the key's last segment (an actor id).
 FrameHandler = Callable[[str, bytes], None]
@@ -86,12 +97,15 @@ class Transport(abc.ABC):
     # ---- many-source channels ---------------------------------------------------
     @abc.abstractmethod
     def put(self, channel: str, source: str, payload: bytes) -> None:
-        """Send ``payload`` on ``bpp/<run>/<channel>/<source>``; may block while the network is
-        congested (use an :class:`Outbox` where the caller must not block)."""
+        """Send ``payload`` on ``bpp/<run>/<channel>/<source>``. On a channel of
+        :data:`SUPERSEDED` it never waits for a slow reader (the frame is dropped for that
+        reader instead); on the others it may block while the network is congested (use an
+        :class:`Outbox` where the caller must not block)."""
 
     @abc.abstractmethod
-    def subscribe(self, channel: str, handler: FrameHandler) -> None:
-        """Call ``handler(source, payload)`` for every frame on ``channel``, from all sources."""
+    def subscribe(self, channel: str, handler: FrameHandler, source: str | None = None) -> None:
+        """Call ``handler(source, payload)`` for every frame on ``channel``: from all sources,
+        or with ``source`` only those on ``bpp/<run>/<channel>/<source>``."""
 
     # ---- weights ------------------------------------------------------------------
     @abc.abstractmethod
@@ -119,6 +133,14 @@ class Transport(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None:
         """Undeclare everything and release the connection; idempotent."""
+
+
+def _only(source: str, handler: FrameHandler) -> FrameHandler:
+    def filtered(got: str, payload: bytes) -> None:
+        if got == source:
+            handler(got, payload)
+
+    return filtered
 
 
 # ---- in-process ---------------------------------------------------------------------------
@@ -156,8 +178,10 @@ class InProcessTransport(Transport):
         _check_channel(channel)
         self._deliver(f"{self.prefix}/{channel}", source, payload)
 
-    def subscribe(self, channel: str, handler: FrameHandler) -> None:
+    def subscribe(self, channel: str, handler: FrameHandler, source: str | None = None) -> None:
         _check_channel(channel)
+        if source is not None:
+            handler = _only(source, handler)
         with self.hub.lock:
             self.hub.subscribers.setdefault(f"{self.prefix}/{channel}", []).append(handler)
 
@@ -315,7 +339,8 @@ class ZenohTransport(Transport):
     """The run's keys on a Zenoh session (client of a router, or peer).
 
     Weights are served by a queryable on ``bpp/<run>/weights/latest``, which
-    answers with the newest frame given to :meth:`publish_weights`.
+    answers with the newest frame given to :meth:`publish_weights`. Each key
+    gets one publisher, ``DROP`` or ``BLOCK`` as the module docstring says.
     """
 
     def __init__(self, run_id: str, session: Any) -> None:
@@ -342,29 +367,30 @@ class ZenohTransport(Transport):
         """Connect as ``config`` says (see :func:`open_zenoh`)."""
         return cls(run_id, open_zenoh(config, deadline_s, stop))
 
-    def _publisher(self, key: str) -> Any:
+    def _publisher(self, key: str, drop: bool) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
+            control = self._zenoh.CongestionControl
             pub = self.session.declare_publisher(
-                key, congestion_control=self._zenoh.CongestionControl.BLOCK
+                key, congestion_control=control.DROP if drop else control.BLOCK
             )
             self._publishers[key] = pub
         return pub
 
     def put(self, channel: str, source: str, payload: bytes) -> None:
         _check_channel(channel)
-        self._publisher(f"{self.prefix}/{channel}/{source}").put(payload)
+        key = f"{self.prefix}/{channel}/{source}"
+        self._publisher(key, channel in SUPERSEDED).put(payload)
 
-    def subscribe(self, channel: str, handler: FrameHandler) -> None:
+    def subscribe(self, channel: str, handler: FrameHandler, source: str | None = None) -> None:
         _check_channel(channel)
 
         def on_sample(sample: Any) -> None:
-            source = str(sample.key_expr).rsplit("/", 1)[1]
-            handler(source, sample.payload.to_bytes())
+            got = str(sample.key_expr).rsplit("/", 1)[1]
+            handler(got, sample.payload.to_bytes())
 
-        self._entities.append(
-            self.session.declare_subscriber(f"{self.prefix}/{channel}/*", on_sample)
-        )
+        key = f"{self.prefix}/{channel}/{'*' if source is None else source}"
+        self._entities.append(self.session.declare_subscriber(key, on_sample))
 
     def publish_weights(self, payload: bytes) -> None:
         with self._lock:
@@ -374,7 +400,7 @@ class ZenohTransport(Transport):
                     f"{self.prefix}/weights/latest", self._answer
                 )
                 self._entities.append(self._queryable)
-        self._publisher(f"{self.prefix}/weights").put(payload)
+        self._publisher(f"{self.prefix}/weights", drop=True).put(payload)
 
     def _answer(self, query: Any) -> None:
         with self._lock:
@@ -390,7 +416,13 @@ class ZenohTransport(Transport):
         )
 
     def fetch_weights(self, timeout_s: float) -> bytes | None:
-        replies = self.session.get(f"{self.prefix}/weights/latest", timeout=timeout_s)
+        # The reply takes the query's congestion control: DROP, so that a querier that
+        # stopped reading cannot stall the learner's queryable.
+        replies = self.session.get(
+            f"{self.prefix}/weights/latest",
+            timeout=timeout_s,
+            congestion_control=self._zenoh.CongestionControl.DROP,
+        )
         newest = None
         for reply in replies:
             if reply.ok is not None:
@@ -435,6 +467,15 @@ class Outbox:
     channel in :attr:`dropped_by_channel`). :attr:`sent` counts frames handed
     to the transport. :meth:`close` gives the sender ``flush_s`` seconds to
     empty the queue, then counts what is left as dropped.
+
+    A put that raises an ``Exception`` (a closed or broken session) is counted
+    as a drop and the sender goes on. One that raises anything else, such as
+    Zenoh's ``pyo3_runtime.PanicException`` (a ``BaseException``), means the
+    session cannot be trusted: it is logged, counted in :attr:`failures`, kept
+    in :attr:`failure`, and the sender thread ends; the owner must end its
+    process (:class:`services.actor_service.ActorService` does, with an error,
+    so that its supervisor restarts it). Frames sent after that are dropped and
+    counted.
     """
 
     def __init__(self, transport: Transport, capacity: int) -> None:
@@ -448,6 +489,8 @@ class Outbox:
         self.sent = 0
         self.dropped = 0
         self.dropped_by_channel: dict[str, int] = {}
+        self.failures = 0
+        self.failure: BaseException | None = None
         self._busy = False
         self._thread = threading.Thread(target=self._run, name="bpp-outbox", daemon=True)
         self._thread.start()
@@ -455,6 +498,9 @@ class Outbox:
     def send(self, channel: str, source: str, payload: bytes) -> None:
         _check_channel(channel)
         with self._cond:
+            if self.failure is not None:  # no sender thread is left to put it
+                self._count_drop(channel)
+                return
             if len(self._queue) >= self.capacity:
                 old_channel = self._queue.popleft()[0]
                 self._count_drop(old_channel)
@@ -484,6 +530,19 @@ class Outbox:
             except Exception as err:  # a closed or broken session: count it, keep going
                 self._count_drop(item[0])
                 _log.warning("put on %s failed: %s", item[0], err)
+            except BaseException as err:  # a Zenoh panic: this session is done for
+                with self._cond:
+                    self.failures += 1
+                    self.failure = err
+                    self._count_drop(item[0])
+                    while self._queue:
+                        self._count_drop(self._queue.popleft()[0])
+                    self._busy = False
+                    self._cond.notify_all()
+                _log.error(
+                    "put on %s raised %s: %s; the outbox stops", item[0], type(err).__name__, err
+                )
+                return
             finally:
                 with self._cond:
                     self._busy = False
