@@ -19,10 +19,23 @@ Kept older batches are corrected V-trace style (:meth:`bpp.algos.PPO.add`;
 
 **Versions.** The weights version is the number of policy updates: SAC's
 gradient steps, or PPO's rollouts trained on. Version 0 is the initial policy.
+
+**Non-finite updates.** Before each training round the networks' and
+optimizers' state is copied; after it, the round's losses and the new
+parameters (policy, critics, SAC's temperature) must be finite. If any is
+not, the networks and optimizers are restored from the copy, the round is
+counted (:attr:`Learner.non_finite_updates`) and logged, and ``train_step``
+returns None: the weights a caller then publishes or checkpoints are those
+of before the round. The round's counters stand (SAC's gradient steps, PPO's
+version and its spent rollout), so the schedules move on and synchronous PPO
+actors get a new version to collect with; its weights equal the last good ones.
 """
 
 from __future__ import annotations
 
+import copy
+import logging
+import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -36,10 +49,16 @@ from services.config import ConfigError, RunConfig
 from services.messages import TransitionBatch, Weights, to_flat
 from services.policy import build_head, ppo_state_independent
 
-__all__ = ["RECENT_EPISODES", "Learner", "resolve_device"]
+__all__ = ["NON_FINITE_UPDATE", "RECENT_EPISODES", "Learner", "resolve_device"]
+
+_log = logging.getLogger(__name__)
 
 #: Finished episodes averaged in the ``episode_return_mean`` metric (as SB3's ep_rew_mean).
 RECENT_EPISODES = 100
+#: The rejection reason of a rolled-back update (``rejected/non_finite_update``).
+NON_FINITE_UPDATE = "non_finite_update"
+#: State entries that are counters, not networks: a rollback keeps their new values.
+_COUNTERS = ("num_timesteps", "n_updates", "version", "generator")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -97,6 +116,7 @@ class Learner:
         self.recent_returns: deque[float] = deque(maxlen=RECENT_EPISODES)
         self.episodes = 0
         self.last_train: dict[str, float] = {}
+        self.non_finite_updates = 0
         self._weights: Weights | None = None
 
     @property
@@ -132,7 +152,8 @@ class Learner:
 
     # ---- learning -----------------------------------------------------------
     def train_step(self, max_updates: int | None = None) -> dict[str, float] | None:
-        """Train if anything is due; returns that round's metrics, or None if nothing ran.
+        """Train if anything is due; returns that round's metrics, or None if nothing ran
+        or the round was rolled back as non-finite (see the module docstring).
 
         SAC takes every due gradient step (at most ``max_updates``); PPO trains
         on its rollout once it is full.
@@ -143,13 +164,62 @@ class Learner:
                 due = min(due, max_updates)
             if due == 0:
                 return None
+            saved = self._networks()
             metrics = self.algo.train(due)
         else:
             if not self.algo.ready:
                 return None
+            saved = self._networks()
             metrics = self.algo.train()
+        bad = self._non_finite(metrics)
+        if bad is not None:
+            self._roll_back(saved)
+            _log.error(
+                "update to version %d rolled back: %s is not finite (%d rolled back so far)",
+                self.version, bad, self.non_finite_updates,
+            )  # fmt: skip
+            return None
         self.last_train = metrics
         return metrics
+
+    def _networks(self) -> dict[str, Any]:
+        """A copy of the networks' and optimizers' state (no replay buffer, no rollout)."""
+        state = (
+            self.algo.state_dict(include_replay=False)
+            if isinstance(self.algo, SAC)
+            else self.algo.state_dict()
+        )
+        return copy.deepcopy({k: v for k, v in state.items() if k not in _COUNTERS})
+
+    def _roll_back(self, saved: Mapping[str, Any]) -> None:
+        state = (
+            self.algo.state_dict(include_replay=False)
+            if isinstance(self.algo, SAC)
+            else self.algo.state_dict()
+        )
+        # load_state_dict copies the optimizer states it is given; the counters stay new.
+        self.algo.load_state_dict({**state, **saved})
+        self.non_finite_updates += 1
+        self._weights = None
+
+    def _non_finite(self, metrics: Mapping[str, float]) -> str | None:
+        """The first non-finite loss or parameter tensor of the last round, by name."""
+        for name, value in metrics.items():
+            if not math.isfinite(value):
+                return f"the loss {name!r}"
+        modules: dict[str, torch.nn.Module] = {"policy": self.algo.policy}
+        if isinstance(self.algo, SAC):
+            modules["critic"] = self.algo.critic
+            modules["critic_target"] = self.algo.critic_target
+        tensors = [
+            (f"{m}.{n}", p) for m, mod in modules.items() for n, p in mod.state_dict().items()
+        ]
+        if isinstance(self.algo, SAC):
+            tensors.append(("log_alpha", self.algo.log_alpha))
+        finite = torch.stack([torch.isfinite(t).all() for _, t in tensors])
+        if bool(finite.all()):
+            return None
+        return f"the parameter {tensors[int((~finite).nonzero()[0])][0]!r}"
 
     def weights(self, incarnation: int = 0) -> Weights:
         """The policy's weights at the current version (cached until the next update)."""
@@ -187,6 +257,7 @@ class Learner:
         """The algorithm's state (SAC's includes the replay buffer) plus the learner's counters."""
         return {
             "algo": self.algo.state_dict(),
+            "non_finite_updates": self.non_finite_updates,
             "transitions_received": self.transitions_received,
             "episodes": self.episodes,
             "recent_returns": list(self.recent_returns),
@@ -195,6 +266,7 @@ class Learner:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.algo.load_state_dict(state["algo"])
+        self.non_finite_updates = int(state.get("non_finite_updates", 0))
         self.transitions_received = int(state["transitions_received"])
         self.episodes = int(state["episodes"])
         self.recent_returns = deque(

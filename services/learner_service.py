@@ -2,16 +2,43 @@
 
 Data path, on the transport's thread (:meth:`LearnerService.on_transitions`)::
 
-    frame -> decode + validate (services.wire) -> per-actor sequence check -> bounded queue
+    frame -> header checks (services.wire.peek_transitions) -> the sender's books (admit)
+          -> decode + validate (services.wire) -> the sender's books -> bounded queue
 
 A frame that fails validation is counted under ``rejected/<reason>`` and
-changes nothing else. A full queue drops its *oldest* batch
-(``dropped/queue``); a jump in an actor's sequence numbers counts the batches
-in between as lost (``lost/gaps``). Per actor, ``received/<actor>``,
-``lost/gaps/<actor>`` and ``next_seq/<actor>`` close its books: of an
-actor that never restarted, ``next_seq = received + gaps + s0``, with ``s0``
-the number of the first batch that arrived (batches lost before it, such as
-an outbox's drops at start-up, are not counted as gaps).
+changes nothing else; so is one its sender's stream has passed
+(``rejected/replayed``) and a new sender's while the books are full of live
+ones (``rejected/too_many_senders``). A frame that arrives while the queue is
+full (``learner.ingest_queue`` batches or ``learner.ingest_bytes`` bytes) or
+while the learner takes no data is dropped undecoded (``dropped/queue``). A
+jump in a stream's sequence numbers counts the batches in between as lost
+(``lost/gaps``), from the stream's ``first_seq`` on. The books, their bounds
+(``learner.max_senders``, ``learner.sender_ttl_s``) and streams are
+:mod:`services.ingest`'s. The metrics carry the books of at most
+``learner.metrics_actors`` actors (``received/<actor>``,
+``lost/gaps/<actor>``, ``next_seq/<actor>``: of an actor that never
+restarted, ``next_seq = received + gaps``) and the totals of all.
+
+**What goes out never waits for a reader.** Weights, acknowledgements, metrics
+and probes are put with ``CongestionControl.DROP`` (:mod:`services.transport`),
+so an actor that stops reading (SIGSTOP, a hung env) cannot stall this loop;
+``loop_max_s`` is the longest pass of the loop so far (an in-learner
+evaluation or a checkpoint counts) and ``loop_recent_max_s`` the longest
+since the last metrics; ``put_max_s`` and ``put_recent_max_s`` are the same
+for the longest single put (weights, an acknowledgement, metrics, a probe).
+Each live actor gets its own acknowledgement on ``bpp/<run>/acks/<actor>``
+(``{"seq", "start"}``: the last batch taken from it), when it changes and at
+least every :data:`ACK_HEARTBEAT_S`.
+
+**Updates.** Each update's losses and new parameters are checked
+(:meth:`services.learner.Learner.train_step`): a non-finite one is rolled
+back, logged and counted (``rejected/non_finite_update``), and never
+published or checkpointed.
+
+**Evaluations** the learner runs itself are logged with ``"source":
+"learner"``; those that come on ``bpp/<run>/eval/<actor>`` must name the
+key's actor (no one may send as ``learner``), so none of them can stand in
+for the learner's own, nor for its final evaluation.
 
 Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
 
@@ -34,13 +61,22 @@ second.
 (synchronous) data from older versions is dropped and counted
 (``stale_dropped``), and actors wait for new weights after each segment.
 
-**Incarnation.** Each start of the learner is an incarnation: 0 for a new
-run, one more than the checkpoint's on ``--resume``. Weights carry it, so
-actors follow a restarted learner whose version counter went back.
+**Incarnation.** Each start of the learner is an incarnation, and no two
+starts of one run have the same one: it is one more than the largest of the
+checkpoint's (on ``--resume``) and the last start's, which
+``<run_dir>/incarnation`` keeps (written and fsynced, with its directory,
+before the first weights go out; ``--overwrite`` keeps it too). Weights carry
+it, so actors take a restarted learner's weights even when its version counter
+went back: after a learner that died before its first checkpoint, and after
+two resumes from one checkpoint.
 
 **Outputs** in ``run_dir = output_dir / run_id``: ``config.yaml``,
 ``metrics.jsonl`` (``"kind"`` ``"train"`` every ``log_every`` env steps,
-``"eval"`` at each evaluation) and ``checkpoints/``. Metrics are also
+``"eval"`` at each evaluation), ``incarnation`` and ``checkpoints/``. A
+failed write of ``metrics.jsonl`` (a full disk) is logged and counted
+(``dropped/log_records``), its partial line removed, and training goes on. A
+resume keeps the records up to the checkpoint's step, skipping (and saying
+so) a last line that a kill cut short. Metrics are also
 published on ``bpp/<run>/metrics/learner``: every ``learner.metrics_every_s``,
 with each ``train`` record (the same values), and after each evaluation of
 its own (the record's fields prefixed ``eval/``) and after each checkpoint
@@ -51,6 +87,7 @@ also every ``eval_every`` steps when an evaluation actor evaluates instead.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -70,10 +107,16 @@ from envs import WahbaBatch, make_from_config
 from envs.factory import WAHBA
 from envs.spaces import spaces_from_config
 from services.actor import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
-from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from services.checkpoint import (
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+    write_text_atomic,
+)
 from services.config import ConfigError, RunConfig
-from services.learner import Learner
-from services.messages import EpisodeReport, MetricsReport, TransitionBatch
+from services.ingest import Ingest
+from services.learner import NON_FINITE_UPDATE, Learner
+from services.messages import EpisodeReport, MetricsReport
 from services.probe import EvalTrace, Prober
 from services.transport import Transport
 from services.wire import (
@@ -85,6 +128,7 @@ from services.wire import (
     encode_metrics,
     encode_probe,
     encode_weights,
+    peek_transitions,
 )
 
 __all__ = [
@@ -94,6 +138,7 @@ __all__ = [
     "build_eval_group",
     "env_spaces",
     "quaternion_slot",
+    "read_records",
 ]
 
 _log = logging.getLogger(__name__)
@@ -119,6 +164,14 @@ RESUMABLE_CHANGES = frozenset(
 RECENT_BATCHES = 1_000
 #: Actor index whose episode seeds the evaluation episodes use (no training actor has it).
 EVAL_ACTOR_INDEX = 1_000_000
+#: An acknowledgement goes to each live actor at least this often, changed or not.
+ACK_HEARTBEAT_S = 0.5
+#: How often senders past their TTL are folded.
+SWEEP_EVERY_S = 1.0
+#: The file, in the run directory, that holds the incarnation of the learner's last start.
+INCARNATION_FILE = "incarnation"
+#: A failed metrics write is logged at most this often (it is counted every time).
+LOG_ERROR_EVERY_S = 60.0
 
 
 def _json_safe(record: Mapping[str, Any]) -> dict[str, Any]:
@@ -130,6 +183,29 @@ def _json_safe(record: Mapping[str, Any]) -> dict[str, Any]:
 
 def _crossed(before: int, after: int, every: int) -> bool:
     return every > 0 and after // every > before // every
+
+
+def read_records(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], str | None]:
+    """``([(line, record), ...], torn)`` of a ``metrics.jsonl``: each line and its record,
+    and the last line if a kill cut it short (it does not parse; it is left out), else None.
+
+    ConfigError naming the line for any other line that is not a JSON object.
+    """
+    lines = path.read_text(errors="replace").split("\n")
+    while lines and not lines[-1].strip():
+        lines.pop()
+    out = []
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+        except ValueError:
+            record = None
+        if not isinstance(record, dict):
+            if number == len(lines):
+                return out, line
+            raise ConfigError(f"{path}: line {number} is not a JSON record: {line[:80]!r}")
+        out.append((line, record))
+    return out, None
 
 
 def build_eval_group(config: RunConfig) -> EnvGroup:
@@ -153,85 +229,6 @@ def quaternion_slot(config: RunConfig) -> tuple[int, int] | None:
     if not config.head.is_bingham:
         return None
     return (0, 4) if config.head.kind == "bpp_rotation" else (3, 7)
-
-
-class _Ingest:
-    """The transport-thread side: counters and the bounded queue, under one lock."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self.queue: deque[TransitionBatch] = deque()
-        self.cond = threading.Condition()
-        self.rejected: dict[str, int] = {}
-        self.dropped_queue = 0
-        self.lost_gaps = 0
-        self.batches_received = 0
-        self.next_seq: dict[str, int] = {}
-        self.received_by: dict[str, int] = {}
-        self.gaps_by: dict[str, int] = {}
-
-    def reject(self, reason: str) -> None:
-        with self.cond:
-            self.rejected[reason] = self.rejected.get(reason, 0) + 1
-
-    def push(self, batch: TransitionBatch) -> None:
-        with self.cond:
-            actor = batch.actor_id
-            expected = self.next_seq.get(actor)
-            if expected is not None and batch.seq > expected:
-                self.lost_gaps += batch.seq - expected
-                self.gaps_by[actor] = self.gaps_by.get(actor, 0) + batch.seq - expected
-            # A sequence that starts over is a restarted actor: a new stream.
-            self.next_seq[actor] = batch.seq + 1
-            self.batches_received += 1
-            self.received_by[actor] = self.received_by.get(actor, 0) + 1
-            if len(self.queue) >= self.capacity:
-                self.queue.popleft()
-                self.dropped_queue += 1
-            self.queue.append(batch)
-            self.cond.notify()
-
-    def counters(self) -> dict[str, Any]:
-        """The counts a checkpoint keeps, so they run on across a resume.
-
-        With them go the sequence numbers expected next from each actor: a resumed
-        learner counts as lost (``lost/gaps``) every batch an actor numbered after the
-        checkpoint, those its crashed predecessor took in and those sent while no learner
-        ran alike. The batches still queued are counted as dropped by the queue: the
-        checkpoint does not hold them, so a resumed learner never trains on them.
-        """
-        with self.cond:
-            return {
-                "rejected": dict(self.rejected),
-                "dropped_queue": self.dropped_queue + len(self.queue),
-                "lost_gaps": self.lost_gaps,
-                "batches_received": self.batches_received,
-                "next_seq": dict(self.next_seq),
-                "received_by": dict(self.received_by),
-                "gaps_by": dict(self.gaps_by),
-            }
-
-    def load_counters(self, saved: Mapping[str, Any]) -> None:
-        def counts(key: str) -> dict[str, int]:
-            return {str(k): int(v) for k, v in saved.get(key, {}).items()}
-
-        with self.cond:
-            self.rejected = counts("rejected")
-            self.dropped_queue = int(saved.get("dropped_queue", 0))
-            self.lost_gaps = int(saved.get("lost_gaps", 0))
-            self.batches_received = int(saved.get("batches_received", 0))
-            self.next_seq = counts("next_seq")
-            self.received_by = counts("received_by")
-            self.gaps_by = counts("gaps_by")
-
-    def pop(self) -> TransitionBatch | None:
-        with self.cond:
-            return self.queue.popleft() if self.queue else None
-
-    def wait(self, timeout_s: float) -> None:
-        with self.cond:
-            if not self.queue:
-                self.cond.wait(timeout_s)
 
 
 def _with_defaults(saved: Mapping[str, Any]) -> dict[str, Any]:
@@ -282,6 +279,7 @@ class LearnerService:
         self.transport = transport
         self.run_dir = config.run_dir
         self.metrics_path = self.run_dir / "metrics.jsonl"
+        previous = self._last_incarnation()  # read first: --overwrite keeps it
         checkpoint = self._prepare_run_dir(resume, overwrite)
         obs_shape, action_space = spaces if spaces is not None else env_spaces(config)
         self.learner = Learner(
@@ -294,14 +292,19 @@ class LearnerService:
             quaternion_slot=quaternion_slot(config),
         )
         self.limits = Limits.from_config(config.transport)
-        self.ingest = _Ingest(config.learner.ingest_queue)
+        lc = config.learner
+        self.ingest = Ingest(lc.ingest_queue, lc.ingest_bytes, lc.max_senders, lc.sender_ttl_s)
         self.incarnation = 0
         self.last_eval: dict[str, float] = {}
         self.extra_state: dict[str, Any] = {}
         self.wall_s = 0.0  # wall time of earlier incarnations
-        self.actors_alive: set[str] = set()
-        self.actors_seen: set[str] = set()
-        self.taken_seq: dict[str, int] = {}  # the last batch taken from each actor
+        self.log_failures = 0
+        self._log_error_at = -math.inf
+        self.loop_max_s = 0.0
+        self._loop_recent_max_s = 0.0
+        self.put_max_s = 0.0
+        self._put_recent_max_s = 0.0
+        self._last_sweep = time.monotonic()
         self._last_acks = -math.inf
         self._lags: deque[int] = deque(maxlen=RECENT_BATCHES)  # policy-version lag of batches
         self._evals: deque[EpisodeReport] = deque(maxlen=64)
@@ -316,6 +319,8 @@ class LearnerService:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if checkpoint is not None:
             self._restore(checkpoint)
+        self.incarnation = max(self.incarnation, previous + 1)
+        write_text_atomic(self.run_dir / INCARNATION_FILE, f"{self.incarnation}\n")
         self._start_steps = self.steps
         self._start_updates = self.learner.algo.n_updates
         (self.run_dir / "config.yaml").write_text(
@@ -328,6 +333,25 @@ class LearnerService:
         self.publish_weights()
 
     # ---- run directory ------------------------------------------------------------
+    def _last_incarnation(self) -> int:
+        """The incarnation of this run's last learner start, -1 if none started."""
+        path = self.run_dir / INCARNATION_FILE
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            return -1
+        try:
+            value = int(text.strip())
+        except ValueError:
+            value = -1
+        if value < 0:
+            raise ConfigError(
+                f"{path} must hold the last learner start's incarnation (an integer >= 0), "
+                f"got {text[:40]!r}; if it is damaged, write into it the largest incarnation "
+                "any learner of this run had (its log says 'incarnation N')"
+            )
+        return value
+
     def _prepare_run_dir(self, resume: bool, overwrite: bool) -> Path | None:
         checkpoint = latest_checkpoint(self.run_dir) if self.run_dir.exists() else None
         if not resume and (checkpoint is not None or self.metrics_path.exists()):
@@ -362,11 +386,13 @@ class LearnerService:
         self.wall_s = float(meta["wall_s"])
         self.ingest.load_counters(meta.get("ingest", {}))
         if self.metrics_path.exists():
-            kept = [
-                line
-                for line in self.metrics_path.read_text().splitlines()
-                if line and json.loads(line)["step"] <= self.steps
-            ]
+            records, torn = read_records(self.metrics_path)
+            if torn is not None:
+                _log.warning(
+                    "%s: skipped its last line, cut short (%d characters: %r), as a kill "
+                    "leaves it", self.metrics_path, len(torn), torn[:60],
+                )  # fmt: skip
+            kept = [line for line, record in records if record.get("step", 0) <= self.steps]
             self.metrics_path.write_text("".join(line + "\n" for line in kept))
         _log.info(
             "resumed %s at step %d, version %d, incarnation %d",
@@ -401,26 +427,60 @@ class LearnerService:
         self.publish_metrics({"checkpoint/step": float(self.steps), "checkpoint/version": version})
         return path
 
-    def log(self, record: Mapping[str, Any]) -> None:
-        with self.metrics_path.open("a") as f:
-            f.write(json.dumps(_json_safe(record)) + "\n")
+    def log(self, record: Mapping[str, Any]) -> bool:
+        """Append ``record`` to ``metrics.jsonl``; False if the write failed (a full disk):
+        then the partial line is cut off again, the failure is counted
+        (``dropped/log_records``) and logged, and training goes on."""
+        line = (json.dumps(_json_safe(record)) + "\n").encode()
+        try:
+            with self.metrics_path.open("ab") as f:
+                start = f.tell()
+                try:
+                    f.write(line)
+                    f.flush()
+                except OSError:
+                    # A partial line would corrupt the next record appended.
+                    with contextlib.suppress(OSError):
+                        f.truncate(start)
+                    raise
+        except OSError as err:
+            self.log_failures += 1
+            if time.monotonic() - self._log_error_at >= LOG_ERROR_EVERY_S:
+                self._log_error_at = time.monotonic()
+                _log.error(
+                    "writing %s failed (training goes on; %d records lost so far): %s",
+                    self.metrics_path, self.log_failures, err,
+                )  # fmt: skip
+            return False
+        return True
 
     # ---- transport-thread handlers ------------------------------------------------
     def on_transitions(self, source: str, payload: bytes) -> None:
-        """Decode, validate and queue one frame; a bad one is only counted."""
+        """Check, book, decode and queue one frame (see the module docstring); a bad one is
+        only counted."""
+        run = self.config.run_id
         try:
-            batch = decode_transitions(
-                payload, self.config.run_id, self.spec, self.limits, actor_id=source
-            )
+            head = peek_transitions(payload, run, self.limits, actor_id=source)
         except WireError as err:
             self.ingest.reject(str(err.reason))
-            _log.debug("rejected a batch from %r: %s", source, err)
+            _log.debug("rejected a batch from %r: %s", source[:80], err)
             return
-        self.ingest.push(batch)
+        nbytes = len(payload)
+        if not self.ingest.admit(head, nbytes):
+            return
+        try:
+            batch = decode_transitions(payload, run, self.spec, self.limits, actor_id=source)
+        except WireError as err:
+            self.ingest.reject(str(err.reason))
+            _log.debug("rejected a batch from %r: %s", source[:80], err)
+            return
+        self.ingest.push(batch, nbytes)
 
     def on_eval(self, source: str, payload: bytes) -> None:
+        """An evaluation actor's report; its id must be the key's (and cannot be the
+        learner's: :data:`services.wire.RESERVED_IDS`)."""
         try:
-            report = decode_episodes(payload, self.config.run_id, self.limits)
+            report = decode_episodes(payload, self.config.run_id, self.limits, actor_id=source)
         except WireError as err:
             self.ingest.reject(str(err.reason))
             return
@@ -430,12 +490,9 @@ class LearnerService:
     def on_alive(self, role: str, ident: str, alive: bool) -> None:
         if role != "actor":
             return
-        with self.ingest.cond:
-            if alive:
-                self.actors_alive.add(ident)
-            else:
-                self.actors_alive.discard(ident)
-        _log.info("actor %s %s", ident, "joined" if alive else "left (liveliness lost)")
+        self.ingest.set_alive(ident, alive)
+        shown = ident if len(ident) <= 80 else ident[:80] + "..."
+        _log.info("actor %s %s", shown, "joined" if alive else "left (liveliness lost)")
 
     # ---- the loop -----------------------------------------------------------------
     @property
@@ -477,8 +534,7 @@ class LearnerService:
                 break
             self.learner.ingest(batch)
             taken += batch.size
-            self.actors_seen.add(batch.actor_id)
-            self.taken_seq[batch.actor_id] = batch.seq
+            self.ingest.mark_taken(batch)
             if batch.policy_version >= 0 and batch.incarnation == self.incarnation:
                 self._lags.append(version - batch.policy_version)
         return taken
@@ -503,7 +559,8 @@ class LearnerService:
         if last is not None and version - last[1] < self.config.learner.publish_every:
             return False
         weights = self.learner.weights(incarnation=self.incarnation)
-        self.transport.publish_weights(encode_weights(weights, self.config.run_id))
+        frame = encode_weights(weights, self.config.run_id)
+        self._timed(self.transport.publish_weights, frame)
         self._published = (self.incarnation, version)
         return True
 
@@ -512,19 +569,15 @@ class LearnerService:
         out = self.learner.metrics()
         elapsed = max(time.monotonic() - self._start, 1e-9)
         consumed = self.steps - self._start_steps
-        with self.ingest.cond:
-            rejected = dict(self.ingest.rejected)
-            out["dropped/queue"] = float(self.ingest.dropped_queue)
-            out["lost/gaps"] = float(self.ingest.lost_gaps)
-            out["batches_received"] = float(self.ingest.batches_received)
-            out["actors_alive"] = float(len(self.actors_alive))
-            for actor, n in sorted(self.ingest.received_by.items()):
-                out[f"received/{actor}"] = float(n)
-                out[f"lost/gaps/{actor}"] = float(self.ingest.gaps_by.get(actor, 0))
-                out[f"next_seq/{actor}"] = float(self.ingest.next_seq[actor])
-        out["actors_seen"] = float(len(self.actors_seen))
-        out["rejected_total"] = float(sum(rejected.values()))
-        out.update({f"rejected/{k}": float(v) for k, v in sorted(rejected.items())})
+        out.update(self.ingest.metrics(self.config.learner.metrics_actors))
+        if self.learner.non_finite_updates:
+            out[f"rejected/{NON_FINITE_UPDATE}"] = float(self.learner.non_finite_updates)
+            out["rejected_total"] += float(self.learner.non_finite_updates)
+        out["dropped/log_records"] = float(self.log_failures)
+        out["loop_max_s"] = self.loop_max_s
+        out["loop_recent_max_s"] = self._loop_recent_max_s
+        out["put_max_s"] = self.put_max_s
+        out["put_recent_max_s"] = self._put_recent_max_s
         out["incarnation"] = float(self.incarnation)
         out["env_steps_per_s"] = consumed / elapsed
         out["updates_per_s"] = (self.learner.algo.n_updates - self._start_updates) / elapsed
@@ -560,11 +613,12 @@ class LearnerService:
         probe = self._prober.probe(
             self.learner.algo.policy, self.steps, self.learner.version, self.incarnation, trace
         )
-        self.transport.put("probe", "learner", encode_probe(probe, self.config.run_id))
+        self._timed(self.transport.put, "probe", "learner", encode_probe(probe, self.config.run_id))
         return True
 
     def _log_eval(self, result: dict[str, float], version: int, source: str) -> None:
-        self.last_eval = result
+        if source == "learner":
+            self.last_eval = result
         record = {"kind": "eval", "step": self.steps, "version": version, "source": source}
         self.log({**record, **result, "wall_s": self.elapsed()})
 
@@ -584,18 +638,27 @@ class LearnerService:
     ) -> int:
         """One pass of the loop; returns updates taken. ``before``: the step count when the
         previous pass ended (for the log/eval/checkpoint schedules)."""
+        began = time.monotonic()
         start = self.steps if before is None else before
         self.drain()
-        # Up to 16 updates a pass, in chunks of publish_every, each chunk's weights published.
+        # Up to max_updates_per_pass updates a pass, in chunks of publish_every, each chunk's
+        # weights published: a bound on how long data and publishes wait for the loop.
         updates = 0
         chunk = self.config.learner.publish_every
-        while updates < 16:
-            done = self.train_due(max_updates=min(chunk, 16 - updates))
+        most = self.config.learner.max_updates_per_pass
+        while updates < most:
+            done = self.train_due(max_updates=min(chunk, most - updates))
             updates += done
             self.publish_weights()
             if done == 0:
                 break
+        self.ingest.taking = not self.done and not (
+            self.config.algo == "sac" and self.owed_updates() > self.config.learner.max_backlog
+        )
         self.after_step(start, extra)
+        took = time.monotonic() - began
+        self.loop_max_s = max(self.loop_max_s, took)
+        self._loop_recent_max_s = max(self._loop_recent_max_s, took)
         return updates
 
     def after_step(self, before: int, extra: Callable[[], Mapping[str, Any]] | None = None) -> None:
@@ -613,9 +676,13 @@ class LearnerService:
         if time.monotonic() - self._last_acks >= cfg.learner.acks_every_s:
             self._last_acks = time.monotonic()
             self.publish_acks()
+        if time.monotonic() - self._last_sweep >= SWEEP_EVERY_S:
+            self._last_sweep = time.monotonic()
+            self.ingest.sweep()
         if time.monotonic() - self._last_metrics >= cfg.learner.metrics_every_s:
             self._last_metrics = time.monotonic()
             self.publish_metrics()
+            self._loop_recent_max_s = self._put_recent_max_s = 0.0
         if _crossed(before, now, cfg.checkpoint_every) and not self.done:
             self.checkpoint(extra() if extra is not None else None)
 
@@ -626,15 +693,23 @@ class LearnerService:
         self.log({"kind": "train", "step": self.steps, **metrics, "wall_s": self.elapsed()})
         self.publish_metrics(metrics)
 
-    def publish_acks(self) -> None:
-        """The last batch taken from each actor, for actors that pace themselves
-        (``actor.max_unconsumed``); sent from the start, so that actors know a live
-        learner is there before it took anything from them."""
-        values = {actor: float(seq) for actor, seq in self.taken_seq.items()}
-        report = MetricsReport(
-            source="learner", step=self.steps, wall_time=time.time(), values=values
-        )
-        self.transport.put("acks", "learner", encode_metrics(report, self.config.run_id))
+    def publish_acks(self) -> int:
+        """Acknowledge, on ``bpp/<run>/acks/<actor>``, the last batch taken from each live
+        actor (``{"seq", "start"}``; ``-1, -1`` before any), for actors that pace themselves
+        (``actor.max_unconsumed``): when it changed, and every :data:`ACK_HEARTBEAT_S`
+        regardless, so that actors know a live learner is there before it took anything
+        from them. One frame of constant size per actor. Returns the frames sent."""
+        due = self.ingest.acks_due(ACK_HEARTBEAT_S)
+        now = time.time()
+        for actor, seq, start in due:
+            report = MetricsReport(
+                source=actor, step=self.steps, wall_time=now,
+                values={"seq": float(seq), "start": float(start)},
+            )  # fmt: skip
+            self._timed(
+                self.transport.put, "acks", actor, encode_metrics(report, self.config.run_id)
+            )
+        return len(due)
 
     def publish_metrics(self, values: Mapping[str, float] | None = None) -> None:
         """Publish ``values`` (default :meth:`metrics`) on ``bpp/<run>/metrics/learner``."""
@@ -644,7 +719,17 @@ class LearnerService:
             wall_time=time.time(),
             values=dict(values) if values is not None else self.metrics(),
         )
-        self.transport.put("metrics", "learner", encode_metrics(report, self.config.run_id))
+        frame = encode_metrics(report, self.config.run_id)
+        self._timed(self.transport.put, "metrics", "learner", frame)
+
+    def _timed(self, send: Callable[..., None], *args: Any) -> None:
+        """``send(*args)``, its duration kept in ``put_max_s`` / ``put_recent_max_s``: what
+        goes out must never wait for a reader (see the module docstring)."""
+        began = time.monotonic()
+        send(*args)
+        took = time.monotonic() - began
+        self.put_max_s = max(self.put_max_s, took)
+        self._put_recent_max_s = max(self._put_recent_max_s, took)
 
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Final train record and evaluation (unless current), checkpoint and weights."""
@@ -655,10 +740,9 @@ class LearnerService:
         # total_steps but before the updates the learner still owed then.
         last_eval = None
         if self.metrics_path.exists():
-            for line in self.metrics_path.read_text().splitlines():
-                record = json.loads(line)
-                if record["kind"] == "eval" and record.get("source") == "learner":
-                    last_eval = (record["step"], record["version"])
+            for _, record in read_records(self.metrics_path)[0]:
+                if record.get("kind") == "eval" and record.get("source") == "learner":
+                    last_eval = (record.get("step"), record.get("version"))
         if last_eval != (self.steps, self.learner.version):
             self.evaluate()
         self.checkpoint(extra)

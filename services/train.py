@@ -26,7 +26,7 @@ run writes ``dashboard-<incarnation>.rrd``, which merges with the others when
 opened together), and served live with ``serve``.
 
 **Resume.** A checkpoint holds the learner (networks, optimizers, replay
-buffer or PPO counters), the actor's counters, generators and sequence
+buffer or PPO counters), the actor's counters, generators, stream id and sequence
 number, and the process's torch/numpy/python generator states. It is taken
 between loop iterations, where PPO's rollout is empty and every Wahba
 episode is finished, so a resumed Wahba run continues to the same numbers as
@@ -61,7 +61,11 @@ __all__ = ["dashboard_outputs", "train"]
 def _actor_state(service: ActorService) -> dict[str, Any]:
     return {
         "actor": service.actor.state_dict(),
-        "actor_service": {"seq": service.seq, "generator": service.generator.get_state()},
+        "actor_service": {
+            "seq": service.seq,
+            "actor_start": service.actor_start,
+            "generator": service.generator.get_state(),
+        },
         "rng": capture_rng_states(),
     }
 
@@ -69,6 +73,8 @@ def _actor_state(service: ActorService) -> dict[str, Any]:
 def _restore_actor(service: ActorService, state: dict[str, Any]) -> None:
     service.actor.load_state_dict(state["actor"])
     service.seq = int(state["actor_service"]["seq"])
+    # The same actor goes on: its stream too, so the learner's books see no restart.
+    service.actor_start = int(state["actor_service"].get("actor_start", service.actor_start))
     service.generator.set_state(state["actor_service"]["generator"])
     restore_rng_states(state["rng"])
 

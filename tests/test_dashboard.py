@@ -273,7 +273,8 @@ def test_the_recording_switch_and_determinism(tmp_path):
     train(on)
     train(off)
     assert (on.run_dir / "dashboard.rrd").exists() and not (off.run_dir / "dashboard.rrd").exists()
-    timing = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s")
+    timing = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "loop_max_s",
+              "loop_recent_max_s", "put_max_s", "put_recent_max_s")  # fmt: skip
 
     def records(run_dir):
         lines = (run_dir / "metrics.jsonl").read_text().splitlines()

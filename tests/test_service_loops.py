@@ -78,10 +78,10 @@ def test_a_rejected_batch_changes_nothing_but_its_counter(tmp_path):
     assert m["lost/gaps"] == 0  # rejected batches do not move the sequence
 
 
-def test_sequence_gaps_are_lost_batches_and_a_full_queue_drops_its_oldest(tmp_path):
+def test_sequence_gaps_are_lost_batches_and_a_full_queue_drops_what_arrives(tmp_path):
     cfg = config(tmp_path, learner={"ingest_queue": 2})
     hub, actor, learner = pair(cfg)
-    batches = [actor.step() for _ in range(5)]  # seq 0..4, all queued: the queue keeps 2
+    batches = [actor.step() for _ in range(5)]  # seq 0..4: the queue keeps 0 and 1
     assert learner.ingest.dropped_queue == 3
     learner.drain()
     stranger = InProcessTransport(cfg.run_id, hub)

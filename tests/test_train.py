@@ -29,7 +29,8 @@ NET = {
 }
 #: Fields of a metrics record that measure time, not the run, and the learner's
 #: incarnation (one more after each resume).
-TIMING = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "incarnation")
+TIMING = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "incarnation",
+          "loop_max_s", "loop_recent_max_s", "put_max_s", "put_recent_max_s")  # fmt: skip
 #: The learning test: Wahba over all of SO(3) (target angles up to MAX_ANGLE degrees),
 #: LEARN_STEPS env steps of one env with LEARN_MATCHES vector pairs, SAC with LEARN_SAC.
 MAX_ANGLE = 180.0
