@@ -10,8 +10,10 @@ A checkpoint is a directory ``<run_dir>/checkpoints/step_<N>/`` holding
 
 It is written as ``step_<N>.tmp``, fsynced, renamed into place with
 :func:`os.replace`, and only then named in ``<run_dir>/checkpoints/latest``
-(itself replaced atomically). A crash at any point leaves the previous
-checkpoint intact and ``latest`` naming a complete one. Loading never uses
+(itself replaced atomically). After each rename the directory that holds it
+is fsynced too, so that the rename itself survives a power loss, not only the
+files' contents. A crash at any point leaves the previous checkpoint intact
+and ``latest`` naming a complete one. Loading never uses
 pickle or ``torch.load``; the JSON records the tensor file's size and SHA-256,
 which are checked first.
 """
@@ -40,6 +42,7 @@ __all__ = [
     "load_checkpoint",
     "restore_rng_states",
     "save_checkpoint",
+    "write_text_atomic",
 ]
 
 #: Written into every ``state.json``; loading refuses anything else.
@@ -105,13 +108,24 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
+def _replace(src: Path, dst: Path) -> None:
+    """``os.replace``, then fsync the directory that holds ``dst``: a rename lives in the
+    directory, and without that it may be lost in a power cut after the call returned."""
+    os.replace(src, dst)
+    _fsync(dst.parent)
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a fsynced temporary file and a rename, then fsync
+    ``path``'s directory: after it returns, ``path`` holds ``text`` even across a crash,
+    and at no moment does it hold anything else than its old or its new text."""
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w") as f:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
+    _replace(tmp, path)
 
 
 def save_checkpoint(
@@ -164,10 +178,10 @@ def _promote(root: Path, tmp: Path, final: Path) -> None:
     moment it names a complete checkpoint.
     """
     if final.exists():
-        _write_text_atomic(root / _LATEST, tmp.name + "\n")
+        write_text_atomic(root / _LATEST, tmp.name + "\n")
         shutil.rmtree(final)
-    os.replace(tmp, final)
-    _write_text_atomic(root / _LATEST, final.name + "\n")
+    _replace(tmp, final)
+    write_text_atomic(root / _LATEST, final.name + "\n")
 
 
 def _write(
@@ -197,6 +211,7 @@ def _write(
         json.dump(document, f)
         f.flush()
         os.fsync(f.fileno())
+    _fsync(tmp)  # the two names in it, before it is renamed into place
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:

@@ -296,15 +296,24 @@ def _add_index_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+#: Decimal hostname parts shorter than this are indices as written (StatefulSet ordinals).
+_DECIMAL_DIGITS = 9
+#: Longest hostname part read as an index: its id, ``actor<index>``, stays within 64 characters.
+_MAX_PART = 36
+
+
 def index_from_hostname(hostname: str) -> int:
     """An actor index from a replica's hostname, distinct for distinct replicas.
 
-    The hostname's last ``-``-separated part: decimal digits are the index as written (a
-    StatefulSet's ``bpp-actor-3`` is 3); any other ``[0-9a-z]`` string is read as a
-    base-36 number. That covers Docker's default hostname, the container id's first 12
-    hex digits (compose), and a Deployment's pod name ``bpp-actor-<hash>-<5 chars>``.
-    Base 36 is one-to-one on strings of one length, so replicas get distinct indices
-    exactly when those parts differ, as container ids and live pod names do.
+    The hostname's last ``-``-separated part, lower-cased. Up to 9 decimal digits without a
+    leading zero (``0`` itself included) are the index as written: a StatefulSet's
+    ``bpp-actor-3`` is 3. Any other ``[0-9a-z]`` string ``p`` of at most 36 characters is
+    ``10**9 + int("1" + p, 36)``: the leading ``1`` keeps strings of different lengths apart
+    (``010`` and ``00a`` are distinct), and the offset keeps them apart from the decimal
+    indices. That covers Docker's default hostname, the container id's first 12 hex digits
+    (compose), and a Deployment's pod name ``bpp-actor-<hash>-<5 chars>``. The map is
+    one-to-one, so replicas get distinct indices exactly when those parts differ, as
+    container ids and live pod names do.
     """
     part = hostname.strip().lower().rsplit("-", 1)[-1]
     if not part or not all(c in "0123456789abcdefghijklmnopqrstuvwxyz" for c in part):
@@ -312,7 +321,15 @@ def index_from_hostname(hostname: str) -> int:
             f"cannot derive an actor index from the hostname {hostname!r}: its last '-' part "
             "must be letters and digits; pass --index N"
         )
-    return int(part) if part.isdigit() else int(part, 36)
+    if len(part) > _MAX_PART:
+        raise ConfigError(
+            f"cannot derive an actor index from the hostname {hostname!r}: its last '-' part "
+            f"has over {_MAX_PART} characters; pass --index N"
+        )
+    canonical = part == "0" or not part.startswith("0")
+    if part.isdigit() and canonical and len(part) <= _DECIMAL_DIGITS:
+        return int(part)
+    return 10**_DECIMAL_DIGITS + int("1" + part, 36)
 
 
 def _actor_index(args: argparse.Namespace) -> int:

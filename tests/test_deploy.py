@@ -30,6 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -509,10 +510,25 @@ def test_actor_indices_from_hostnames_are_distinct_per_replica():
     assert index_from_hostname("bpp-actor-12") == 12
     pods = [f"bpp-actor-5d8c7b9f4-{s}" for s in ("x7k2p", "x7k2q", "b2c4d", "zzzzz")]
     assert len({index_from_hostname(p) for p in pods}) == 4  # a Deployment's pods
-    assert index_from_hostname("bpp-actor-5d8c7b9f4-x7k2p") == int("x7k2p", 36)
-    for bad in ("", "actor-", "host_name", "bpp-actor-é"):
+    assert index_from_hostname("bpp-actor-5d8c7b9f4-x7k2p") == 10**9 + int("1x7k2p", 36)
+    for bad in ("", "actor-", "host_name", "bpp-actor-é", "a" * 37):
         with pytest.raises(ValueError, match="cannot derive an actor index"):
             index_from_hostname(bad)
+
+
+def test_actor_indices_from_hostnames_of_other_lengths_and_leading_zeros_are_distinct():
+    """Base 36 alone maps ``010`` and ``00a`` (and ``10`` and ``a``) to one index."""
+    parts = ["010", "00a", "10", "a", "0", "00", "000000000012", "12", "999999999", "1000000000"]
+    indices = [index_from_hostname(f"bpp-actor-{p}") for p in parts]
+    assert len(set(indices)) == len(parts), dict(zip(parts, indices, strict=True))
+    # Every id fits the wire's 64 characters, the longest part too.
+    from services.actor_service import actor_name
+
+    assert len(actor_name(index_from_hostname("z" * 36))) <= 64
+    rng = np.random.default_rng(0)
+    alphabet = list("0123456789abcdefghijklmnopqrstuvwxyz")
+    many = {"".join(rng.choice(alphabet, int(rng.integers(1, 6)))) for _ in range(5000)}
+    assert len({index_from_hostname(p) for p in many}) == len(many)
 
 
 def test_config_defaults_to_bpp_config(monkeypatch):
