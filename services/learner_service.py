@@ -51,9 +51,10 @@ Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
 :attr:`bpp.algos.SAC.updates_due`, the schedule of ``sac.replay_ratio`` or
 ``train_freq``/``gradient_steps`` applied to the transitions received from
 all actors. The learner waits for data when it is ahead, and takes no more
-data while it owes more than ``learner.max_backlog`` steps: then the ingest
-queue fills and drops its oldest batches (``dropped/queue``), so the replay
-ratio holds and the data the learner could not use is counted. The ratio
+data while it owes more than ``learner.max_backlog`` steps: then the batches
+that arrive are dropped undecoded (``dropped/queue``), so the replay ratio
+holds and the data the learner could not use is counted. A pass takes at
+most ``learner.max_updates_per_pass`` updates. The ratio
 achieved is reported (``replay_ratio``), as are env steps consumed per
 second.
 

@@ -432,7 +432,9 @@ def _open(data: Any, kind: Kind, limits: Limits) -> tuple[memoryview, int, int]:
         raise WireError(Reason.BAD_MAGIC, f"frame starts with {bytes(magic)!r}, not {MAGIC!r}")
     if version != SCHEMA_VERSION:
         raise WireError(
-            Reason.BAD_VERSION, f"schema version {version}, this receiver reads {SCHEMA_VERSION}"
+            Reason.BAD_VERSION,
+            f"schema version {version}, this receiver reads {SCHEMA_VERSION} (every process "
+            "of a run must run the same bpp release)",
         )
     if code != kind:
         got = Kind(code).name.lower() if code in set(Kind) else f"unknown kind {code}"
