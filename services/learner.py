@@ -21,19 +21,23 @@ Kept older batches are corrected V-trace style (:meth:`bpp.algos.PPO.add`;
 gradient steps, or PPO's rollouts trained on. Version 0 is the initial policy.
 
 **Non-finite updates.** Before each training round the networks' and
-optimizers' state is copied; after it, the round's losses and the new
-parameters (policy, critics, SAC's temperature) must be finite. If any is
-not, the networks and optimizers are restored from the copy, the round is
-counted (:attr:`Learner.non_finite_updates`) and logged, and ``train_step``
-returns None: the weights a caller then publishes or checkpoints are those
-of before the round. The round's counters stand (SAC's gradient steps, PPO's
-version and its spent rollout), so the schedules move on and synchronous PPO
-actors get a new version to collect with; its weights equal the last good ones.
+optimizers' state is copied (one fused copy into buffers kept between
+rounds); after it, the round's
+losses and the new parameters (policy, critics, SAC's temperature) must be
+finite. If any is not, or the round raised a RuntimeError or ValueError (a
+step that made the networks NaN fails the next step's sampling), the networks
+and optimizers are restored from the copy, the round is counted
+(:attr:`Learner.non_finite_updates`) and logged, and ``train_step`` returns
+None: the weights a caller then publishes or checkpoints are those of before
+the round. The round's counters stand (SAC's gradient steps, PPO's version
+and its spent rollout), so the schedules move on and synchronous PPO actors
+get a new version to collect with; its weights equal the last good ones.
+After :data:`MAX_FAILED_ROUNDS_IN_A_ROW` rounds rolled back in a row the
+learner raises: then it is not a few bad transitions.
 """
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 from collections import deque
@@ -49,7 +53,13 @@ from services.config import ConfigError, RunConfig
 from services.messages import TransitionBatch, Weights, to_flat
 from services.policy import build_head, ppo_state_independent
 
-__all__ = ["NON_FINITE_UPDATE", "RECENT_EPISODES", "Learner", "resolve_device"]
+__all__ = [
+    "MAX_FAILED_ROUNDS_IN_A_ROW",
+    "NON_FINITE_UPDATE",
+    "RECENT_EPISODES",
+    "Learner",
+    "resolve_device",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -57,8 +67,9 @@ _log = logging.getLogger(__name__)
 RECENT_EPISODES = 100
 #: The rejection reason of a rolled-back update (``rejected/non_finite_update``).
 NON_FINITE_UPDATE = "non_finite_update"
-#: State entries that are counters, not networks: a rollback keeps their new values.
-_COUNTERS = ("num_timesteps", "n_updates", "version", "generator")
+#: Rounds rolled back in a row after which the learner gives up (something other than a few
+#: bad transitions is wrong: a bug, or a buffer full of poison).
+MAX_FAILED_ROUNDS_IN_A_ROW = 100
 
 
 def resolve_device(name: str) -> torch.device:
@@ -117,6 +128,11 @@ class Learner:
         self.episodes = 0
         self.last_train: dict[str, float] = {}
         self.non_finite_updates = 0
+        self._failed_in_a_row = 0
+        self._saved: list[torch.Tensor] = []  # the state before a round (see train_step)
+        # (optimizer states, the tensors a round changes, the parameters by name)
+        self._tensors: tuple[int, list[torch.Tensor], list[tuple[str, torch.Tensor]]] | None
+        self._tensors = None
         self._weights: Weights | None = None
 
     @property
@@ -158,68 +174,122 @@ class Learner:
         SAC takes every due gradient step (at most ``max_updates``); PPO trains
         on its rollout once it is full.
         """
-        if isinstance(self.algo, SAC):
-            due = self.algo.updates_due
+        algo = self.algo
+        if isinstance(algo, SAC):
+            due = algo.updates_due
             if max_updates is not None:
                 due = min(due, max_updates)
             if due == 0:
                 return None
-            saved = self._networks()
-            metrics = self.algo.train(due)
-        else:
-            if not self.algo.ready:
-                return None
-            saved = self._networks()
-            metrics = self.algo.train()
+        elif not algo.ready:
+            return None
+        saved = self._networks()
+        start = algo.n_updates
+        try:
+            metrics = algo.train(due) if isinstance(algo, SAC) else algo.train()
+        except (RuntimeError, ValueError) as err:
+            # A step that made the networks NaN fails the next one's sampling (the Bingham
+            # sampler finds no acceptable proposal): a non-finite round as well.
+            self._failed_round(saved, f"the round raised {type(err).__name__}: {err}", err)
+            if isinstance(algo, SAC):  # the round's updates are spent, as on success
+                algo.n_updates = start + due
+            else:  # as PPO.train ends: the rollout is spent, a new version follows
+                algo.rollout.reset()
+                algo.version += 1
+            return None
         bad = self._non_finite(metrics)
         if bad is not None:
-            self._roll_back(saved)
-            _log.error(
-                "update to version %d rolled back: %s is not finite (%d rolled back so far)",
-                self.version, bad, self.non_finite_updates,
-            )  # fmt: skip
+            self._failed_round(saved, f"{bad} is not finite", None)
             return None
+        self._failed_in_a_row = 0
         self.last_train = metrics
         return metrics
 
-    def _networks(self) -> dict[str, Any]:
-        """A copy of the networks' and optimizers' state (no replay buffer, no rollout)."""
-        state = (
-            self.algo.state_dict(include_replay=False)
-            if isinstance(self.algo, SAC)
-            else self.algo.state_dict()
-        )
-        return copy.deepcopy({k: v for k, v in state.items() if k not in _COUNTERS})
+    def _failed_round(
+        self, saved: tuple[list[torch.Tensor], int], why: str, err: BaseException | None
+    ) -> None:
+        self._roll_back(saved)
+        self._failed_in_a_row += 1
+        _log.error(
+            "update to version %d rolled back: %s (%d rolled back so far, %d in a row)",
+            self.version, why, self.non_finite_updates, self._failed_in_a_row,
+        )  # fmt: skip
+        if self._failed_in_a_row >= MAX_FAILED_ROUNDS_IN_A_ROW:
+            raise RuntimeError(
+                f"{self._failed_in_a_row} training rounds in a row were rolled back as "
+                f"non-finite; the last: {why}"
+            ) from err
 
-    def _roll_back(self, saved: Mapping[str, Any]) -> None:
-        state = (
-            self.algo.state_dict(include_replay=False)
-            if isinstance(self.algo, SAC)
-            else self.algo.state_dict()
-        )
-        # load_state_dict copies the optimizer states it is given; the counters stay new.
-        self.algo.load_state_dict({**state, **saved})
+    def _modules(self) -> list[torch.nn.Module]:
+        if isinstance(self.algo, SAC):
+            return [self.algo.policy, self.algo.critic, self.algo.critic_target]
+        return [self.algo.policy]
+
+    def _optimizers(self) -> list[torch.optim.Optimizer]:
+        if isinstance(self.algo, SAC):
+            opts = [self.algo.critic_opt, self.algo.actor_opt, self.algo.alpha_opt]
+            return [o for o in opts if o is not None]
+        return [self.algo.optimizer]
+
+    def _state_tensors(self) -> list[torch.Tensor]:
+        """Every tensor a round of training changes, detached: parameters, buffers, SAC's
+        temperature and the optimizers' states, in a fixed order. Kept between rounds (a
+        round changes them in place); made again when the optimizers made their first
+        states, and after :meth:`load_state_dict`."""
+        n_states = sum(len(o.state) for o in self._optimizers())
+        if self._tensors is None or self._tensors[0] != n_states:
+            out = [t for m in self._modules() for t in (*m.parameters(), *m.buffers())]
+            if isinstance(self.algo, SAC):
+                out.append(self.algo.log_alpha)
+            for opt in self._optimizers():
+                for state in opt.state.values():
+                    out.extend(v for v in state.values() if isinstance(v, torch.Tensor))
+            named = [
+                (f"{name}.{n}", p.detach())
+                for name, m in zip(
+                    ("policy", "critic", "critic_target"), self._modules(), strict=False
+                )
+                for n, p in m.named_parameters()
+            ]
+            if isinstance(self.algo, SAC):
+                named.append(("log_alpha", self.algo.log_alpha.detach()))
+            self._tensors = (n_states, [t.detach() for t in out], named)
+            self._saved = [torch.empty_like(t) for t in self._tensors[1]]
+        return self._tensors[1]
+
+    def _networks(self) -> tuple[list[torch.Tensor], int]:
+        """Copy the state a round changes into buffers kept between rounds (one fused copy,
+        no allocation); returns them and how many optimizer states there were."""
+        tensors = self._state_tensors()
+        torch._foreach_copy_(self._saved, tensors)
+        return self._saved, len(tensors)
+
+    def _roll_back(self, saved: tuple[list[torch.Tensor], int]) -> None:
+        copies, n_tensors = saved
+        if len(self._state_tensors()) != n_tensors:
+            # The round made the optimizers' first states (and they hold its NaN): start
+            # them afresh, as before the round.
+            for opt in self._optimizers():
+                opt.state.clear()
+        with torch.no_grad():
+            torch._foreach_copy_(self._state_tensors(), copies[:n_tensors])
         self.non_finite_updates += 1
         self._weights = None
 
     def _non_finite(self, metrics: Mapping[str, float]) -> str | None:
-        """The first non-finite loss or parameter tensor of the last round, by name."""
+        """What of the last round is not finite (a loss or a parameter tensor), or None."""
         for name, value in metrics.items():
             if not math.isfinite(value):
                 return f"the loss {name!r}"
-        modules: dict[str, torch.nn.Module] = {"policy": self.algo.policy}
-        if isinstance(self.algo, SAC):
-            modules["critic"] = self.algo.critic
-            modules["critic_target"] = self.algo.critic_target
-        tensors = [
-            (f"{m}.{n}", p) for m, mod in modules.items() for n, p in mod.state_dict().items()
-        ]
-        if isinstance(self.algo, SAC):
-            tensors.append(("log_alpha", self.algo.log_alpha))
-        finite = torch.stack([torch.isfinite(t).all() for _, t in tensors])
+        self._state_tensors()
+        assert self._tensors is not None
+        named = self._tensors[2]
+        # One reduction per tensor, one synchronisation: an inf or NaN anywhere makes its
+        # norm non-finite (so would a finite value near 3e38, itself a broken net).
+        finite = torch.isfinite(torch.stack(torch._foreach_norm([t for _, t in named])))
         if bool(finite.all()):
             return None
-        return f"the parameter {tensors[int((~finite).nonzero()[0])][0]!r}"
+        return f"the parameter {named[int((~finite).nonzero()[0])][0]!r}"
 
     def weights(self, incarnation: int = 0) -> Weights:
         """The policy's weights at the current version (cached until the next update)."""
@@ -274,3 +344,4 @@ class Learner:
         )
         self.last_train = {k: float(v) for k, v in state["last_train"].items()}
         self._weights = None
+        self._tensors = None  # the optimizers hold new state tensors

@@ -209,6 +209,49 @@ def test_a_non_finite_update_is_rolled_back_and_never_published(tmp_path, algo):
     assert all(torch.isfinite(p).all() for p in learner.learner.algo.policy.parameters())
 
 
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_a_rolled_back_round_leaves_every_tensor_as_it_was(tmp_path, algo):
+    """Networks, SAC's temperature and the optimizers' moments after a rollback are those of
+    before the round, to the bit; the counters moved on."""
+    import copy
+
+    from services.learner import Learner
+
+    cfg = config(tmp_path, algo)
+    hub = InProcessHub()
+    actor = ActorService(cfg, InProcessTransport(cfg.run_id, hub), 0, threaded_outbox=False)
+    actor.actor.load_weights(to_flat(actor.actor.policy.state_dict(), 0))
+    good = actor.step()
+    learner = Learner(cfg, actor.actor.obs_shape, actor.actor.action_space, n_envs=2)
+    for i in range(4):  # a good round first, so that the optimizers hold moments
+        learner.ingest(dataclasses.replace(good, seq=i))
+    assert learner.train_step() is not None
+    bad = dataclasses.replace(good, reward=np.full_like(good.reward, 3e38))
+    for _ in range(4):  # every row of the replay (or the rollout) now
+        learner.ingest(dataclasses.replace(bad, policy_version=learner.version))
+    sac = algo == "sac"
+    state = learner.algo.state_dict(include_replay=False) if sac else learner.algo.state_dict()
+    before = copy.deepcopy(state)
+    if sac:
+        learner.algo.replay.pos = learner.algo.replay.size = 0  # sample only the bad rows
+        learner.ingest(dataclasses.replace(bad, policy_version=learner.version))
+    updates = learner.algo.n_updates
+    assert learner.train_step() is None and learner.non_finite_updates == 1
+    assert learner.algo.n_updates > updates
+    after = learner.algo.state_dict(include_replay=False) if sac else learner.algo.state_dict()
+
+    def same(a, b, where=""):
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, b), where
+        elif isinstance(a, dict):
+            for k in a:
+                same(a[k], b[k], f"{where}/{k}")
+
+    for key in before:
+        if key not in ("n_updates", "num_timesteps", "version", "generator"):
+            same(before[key], after[key], key)
+
+
 # ---- findings 9 and 10: metrics.jsonl -----------------------------------------------------
 def test_resume_skips_a_torn_last_metrics_line_and_says_so(tmp_path, caplog):
     """On 0b8a757 the partial line a kill leaves stopped --resume with a JSONDecodeError."""
