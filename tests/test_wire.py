@@ -589,3 +589,38 @@ def test_random_byte_flips_raise_only_wire_errors(kind):
 
 def test_kind_codes_are_distinct_and_stable():
     assert [k.value for k in Kind] == [1, 2, 3, 4, 5]
+
+
+def test_a_frame_of_schema_2_is_refused_naming_both_versions():
+    """A sender of the release before actor_start and first_seq: its frame (schema 2, its
+    header without those fields) is refused before its header is read, with a reason."""
+    header = json.loads(SAC_FRAME[12 : 12 + struct.unpack_from("<I", SAC_FRAME, 8)[0]])
+    del header["actor_start"], header["first_seq"]
+    old = Frame.parse(SAC_FRAME)
+    old.version, old.header = 2, header
+    with pytest.raises(WireError) as info:
+        decode_transitions(old.bytes(), RUN, SMALL)
+    assert info.value.reason is Reason.BAD_VERSION
+    assert "schema version 2, this receiver reads 3" in str(info.value)
+    assert "same bpp release" in str(info.value)
+
+
+def test_ids_of_64_characters_pass_and_peek_checks_what_decode_checks_first():
+    from services.wire import peek_transitions
+
+    batch = make_batch(SMALL, actor_id="a" * 64, actor_start=2**53 - 1, first_seq=3, seq=5)
+    frame = encode_transitions(batch, RUN)
+    peeked = peek_transitions(frame, RUN, actor_id="a" * 64)
+    back = decode_transitions(frame, RUN, SMALL, actor_id="a" * 64)
+    assert (peeked.actor_id, peeked.actor_start, peeked.first_seq, peeked.seq) == (
+        "a" * 64, 2**53 - 1, 3, 5,
+    )  # fmt: skip
+    assert (back.actor_start, back.first_seq, back.seq) == (2**53 - 1, 3, 5)
+    # A frame bad in its header fails peek with decode's reason; one bad in its arrays
+    # passes peek.
+    with pytest.raises(WireError, match="bad_value: seq must be in"):
+        peek_transitions(head(SAC_FRAME, first_seq=99), RUN)
+    bad = batch_with("reward", 3e38)
+    peek_transitions(bad, RUN)
+    with pytest.raises(WireError, match="out_of_range"):
+        decode_transitions(bad, RUN, SMALL)
