@@ -552,7 +552,8 @@ def test_learner_kill_9_resume_failed_checkpoint_and_sigterm(procs, tmp_path, fr
         )
         # The gaps are counted when each actor's first batch after the resume arrives (the
         # resumed learner may first train its backlog on the restored replay alone).
-        received = meta["ingest"]["received_by"]
+        books = meta["ingest"]["senders"]
+        received = {n: books[n]["received"] for n in actors if n in books}
         wait_for(
             lambda: all(watch.get("learner", f"received/{n}") > received.get(n, 0) for n in actors),
             30,
