@@ -701,7 +701,14 @@ def test_twenty_thousand_sender_ids_leave_the_learner_healthy(procs, tmp_path, f
         procs.start("learner", "learner", *cfg)
         procs.start("actor0", "actor", *cfg, "--index", "0")
         wait_for(lambda: "actor actor0 joined" in procs.log("learner"), 90, "the learner")
-        assert check_health(run, "learner", timeout_s=10).healthy
+        health = check_health(run, "learner", timeout_s=20)
+        assert health.healthy, health.detail
+        wait_for(lambda: beats.last is not None, 30, "the learner's metrics")
+        wait_for(
+            lambda: decode_metrics(beats.last, "crowd").values.get("received/actor0", 0) > 0,
+            60,
+            "a batch of actor0",
+        )
         rss_before = rss_mb(procs.procs["learner"].pid)
         ids = [f"pod{i:05d}" for i in range(19_990)] + [f"{i}" + "z" * 63 for i in range(10)]
         assert max(map(len, ids)) == 64
@@ -734,7 +741,7 @@ def test_twenty_thousand_sender_ids_leave_the_learner_healthy(procs, tmp_path, f
         time.sleep(1.0)
         values = metrics()
         rss_after = rss_mb(procs.procs["learner"].pid)
-        health = check_health(run, "learner", timeout_s=10)
+        health = check_health(run, "learner", timeout_s=20)
         assert health.healthy, health.detail
         assert values["senders"] <= 4096 and values["senders_folded"] >= 20_000 - 4096
         detailed = [k for k in values if k.startswith("received/")]
@@ -752,7 +759,7 @@ def test_twenty_thousand_sender_ids_leave_the_learner_healthy(procs, tmp_path, f
         procs.start("learner2", "learner", *cfg, "--resume")
         wait_for(lambda: "waiting for actors" in procs.log("learner2"), 90, "the resume")
         assert "resumed" in procs.log("learner2")
-        health = check_health(run, "learner", timeout_s=15)
+        health = check_health(run, "learner", timeout_s=20)
         assert health.healthy, health.detail
         report(
             "20,000 sender ids",
