@@ -49,7 +49,7 @@ What each role may do (``<run>`` is the run id, ``*`` for any run) is
 :data:`ROLE_RULES`:
 
 =========  ====================================================================
-learner    put weights, ``acks/learner``, ``metrics/learner``, ``probe/learner``;
+learner    put weights, ``acks/*`` (one per actor), ``metrics/learner``, ``probe/learner``;
            answer queries on ``weights/latest``; subscribe to transitions,
            episodes, eval, and its own ``metrics/learner`` (its healthcheck)
 actor      put transitions, episodes, eval, ``metrics/actor*``; subscribe to
@@ -110,7 +110,7 @@ DEFAULT_LIFETIME = datetime.timedelta(days=30)
 #: Ingress: what the role may send into the router; egress: what the router may deliver to it.
 ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "learner": {
-        "put": (("weights", "acks/learner", "metrics/learner", "probe/learner"),
+        "put": (("weights", "acks/*", "metrics/learner", "probe/learner"),
                 ("transitions/*", "episodes/*", "eval/*", "metrics/learner")),
         "declare_subscriber": (("transitions/*", "episodes/*", "eval/*", "metrics/learner"),
                                ("**",)),
@@ -123,7 +123,7 @@ ROLE_RULES: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     },
     "actor": {
         "put": (("transitions/*", "episodes/*", "eval/*", "metrics/actor$*"),
-                ("weights", "acks/learner")),
+                ("weights", "acks/*")),
         "declare_subscriber": (("weights", "acks/*"), ("**",)),
         "declare_queryable": ((), ("weights/latest",)),
         "query": (("weights/latest",), ()),

@@ -227,8 +227,10 @@ def test_access_control_per_role(router, files):
             [],
             {"transitions": [], "metrics": [], "weights": [], "probe": []},
         )
+        acks: list[tuple[str, bytes]] = []
         learner.subscribe("transitions", lambda src, p: transitions.append(p))
         other_actor.subscribe_weights(weights.append)
+        other_actor.subscribe("acks", lambda src, p: acks.append((src, p)), source="actor1")
         dashboard.subscribe("transitions", lambda src, p: seen["transitions"].append(p))
         dashboard.subscribe("metrics", lambda src, p: seen["metrics"].append((src, p)))
         dashboard.subscribe_weights(seen["weights"].append)
@@ -241,7 +243,8 @@ def test_access_control_per_role(router, files):
         learner.publish_weights(b"genuine")
         # Actors may not speak for the learner; the dashboard may not publish at all.
         actor.put("metrics", "learner", b"forged learner metrics")
-        actor.put("acks", "learner", b"forged acks")
+        actor.put("acks", "actor1", b"forged ack")
+        learner.put("acks", "actor1", b"genuine ack")
         actor.put("probe", "learner", b"forged probe")
         learner.put("probe", "learner", b"probe")
         dashboard.put("transitions", "actor0", b"forged by the dashboard")
@@ -254,6 +257,7 @@ def test_access_control_per_role(router, files):
         time.sleep(0.3)  # anything forged would have arrived by now
         assert transitions == [b"real"]
         assert weights == [b"genuine"]
+        assert acks == [("actor1", b"genuine ack")]  # each actor's own ack, from the learner
         assert other_actor.fetch_weights(timeout_s=2.0) == b"genuine"
         assert dashboard.fetch_weights(timeout_s=2.0) == b"genuine"
         assert seen["weights"] == [b"genuine"]
