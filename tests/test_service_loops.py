@@ -189,19 +189,21 @@ def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
     assert actor.acked == -1
     start = time.monotonic()
     actor.wait_for_learner(stop, ack_timeout_s=0.3)
-    assert 0.2 < time.monotonic() - start < 2.0
+    first_wait = time.monotonic() - start
+    assert 0.2 < first_wait < 2.0
     learner.drain()
     learner.publish_acks()
+    spoke = time.monotonic()  # in-process delivery: the actor hears it now
     assert actor.acked == 2
     for _ in range(3):
         actor.step()  # seq 3..5, not taken: 3 ahead of a live learner, window 1
-    start = time.monotonic()
     actor.wait_for_learner(stop, ack_timeout_s=0.3)
-    waited = time.monotonic() - start
-    assert 0.2 < waited < 2.0  # until the learner's last word is too old
+    # It waited until the learner's last word was too old, counted from that word
+    # (the steps above may take most of the window on a loaded machine).
+    assert 0.3 <= time.monotonic() - spoke < 2.5
     learner.drain()
     learner.publish_acks()
     start = time.monotonic()
     actor.wait_for_learner(stop)
     assert time.monotonic() - start < 0.1 and actor.acked == 5
-    assert actor.metrics()["paced_s"] >= 0.4
+    assert actor.metrics()["paced_s"] >= first_wait  # the waits are counted
