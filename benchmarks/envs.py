@@ -41,6 +41,7 @@ sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from typing import Any  # noqa: E402
@@ -225,6 +226,50 @@ def bench_actor(n_steps: int, repeats: int) -> None:
             )
 
 
+def _us_per_call(fn: Any, n: int) -> float:
+    for _ in range(20):
+        fn()
+    start = time.process_time()
+    for _ in range(n):
+        fn()
+    return (time.process_time() - start) / n * 1e6
+
+
+@torch.no_grad()
+def bench_policy_call(n: int) -> None:
+    """What an actor's policy call costs, and where a Bingham head's goes."""
+    from bpp.algos import SACPolicy
+    from bpp.distributions.bingham import Bingham, gram_schmidt
+    from bpp.networks import NetworkConfig
+    from envs import EnvConfig
+    from envs.spaces import spaces_from_config
+    from services.config import HeadConfig
+    from services.policy import build_head
+
+    obs_space, space = spaces_from_config(EnvConfig(name=TASK, action_mode="delta"))
+    torch.manual_seed(0)
+    for kind in ("gpp_pose_tanh", "bpp_pose_tanh"):
+        head = build_head(HeadConfig(kind=kind), space)
+        policy = SACPolicy(obs_space.shape, head, NetworkConfig())
+        for batch in (1, 4):
+            obs = torch.randn(batch, *obs_space.shape)
+            act = _us_per_call(functools.partial(policy.act, obs), n)
+            network = _us_per_call(functools.partial(policy, obs), n)
+            print(
+                f"Policy call {kind}, batch {batch}: act {act:.0f} us, "
+                f"network alone {network:.0f} us"
+            )
+    v = torch.randn(1, 19)
+    vectors = v[:, 3:].reshape(1, 4, 4)
+    dist = Bingham.from_vector(v, validate_args=False)
+    print(
+        "Bingham parts, batch 1: from_vector "
+        f"{_us_per_call(lambda: Bingham.from_vector(v, validate_args=False), n):.0f} us (of which "
+        f"gram_schmidt {_us_per_call(lambda: gram_schmidt(vectors), n):.0f} us), sample "
+        f"{_us_per_call(dist.sample, n):.0f} us"
+    )
+
+
 def bench_wahba(episodes: int, batch_size: int, repeats: int) -> None:
     rng = np.random.default_rng(0)
     actions = rng.normal(size=(episodes, 4))
@@ -262,6 +307,7 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     print(f"torch threads: {torch.get_num_threads()}")
     bench_maniskill("delta", args.steps, args.repeats)
+    bench_policy_call(2000)
     bench_actor(args.steps // 2, args.repeats)
     bench_wahba(args.wahba_episodes, args.batch_size, args.repeats)
 
