@@ -100,7 +100,7 @@ import numpy as np
 import sapien
 import torch
 
-from envs.maniskill.config import ManiSkillConfig, PoseActionConfig
+from envs.maniskill.config import ManiSkillConfig, PoseActionConfig, resolve_workspace
 from envs.maniskill.ik import BestEffortIK
 from envs.maniskill.layout import POSE_ACTION_DIM, POSE_ACTION_LAYOUT
 
@@ -249,8 +249,6 @@ class PoseActionEnv(gym.Env):
         max_episode_steps: int,
         seed: int | None = None,
     ) -> None:
-        from envs.maniskill.config import resolve_workspace
-
         if action_mode not in CONTROL_MODES:
             raise ValueError(
                 f"action_mode must be one of {sorted(CONTROL_MODES)}, got {action_mode!r}"
