@@ -95,6 +95,8 @@ _ACTOR_SERIES = {
     "steps_per_s": "throughput/produced",
     "dropped/outbox": "messages/dropped_outbox",
 }
+#: How many metrics sources get a "recording" line in the log.
+_SOURCES_LOGGED = 256
 _AXIS_COLORS = np.array([[230, 60, 60], [60, 200, 60], [70, 110, 240]], dtype=np.uint8)
 _TARGET_COLORS = np.array([[255, 190, 190], [190, 255, 190], [190, 210, 255]], dtype=np.uint8)
 _DISPERSION_NAMES = {
@@ -412,6 +414,7 @@ class DashboardService:
         self.limits = limits if limits is not None else Limits()
         self.received: dict[str, int] = {}
         self._count_lock = threading.Lock()
+        self._sources: set[str] = set()
         transport.subscribe("metrics", self._handler("metrics", self._on_metrics))
         transport.subscribe("episodes", self._handler("episodes", self._on_episodes))
         transport.subscribe("eval", self._handler("eval", self._on_episodes))
@@ -433,6 +436,10 @@ class DashboardService:
     def _on_metrics(self, source: str, payload: bytes) -> None:
         run = self.transport.run_id
         self.dashboard.log_metrics(decode_metrics(payload, run, self.limits, source=source))
+        # Say when a source's curves start (bounded: ids from pod churn never end).
+        if source not in self._sources and len(self._sources) < _SOURCES_LOGGED:
+            self._sources.add(source)
+            _log.info("dashboard: recording the metrics of %s", source)
 
     def _on_episodes(self, source: str, payload: bytes) -> None:
         run = self.transport.run_id

@@ -337,6 +337,8 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
     assert launch.returncode == 0, procs.log("launch")
     assert procs.stop("dashboard", timeout_s=20.0) == 0, procs.log("dashboard")
     assert "dashboard: closed" in procs.log("dashboard")
+    for source in ("actor0", "actor1", "learner"):
+        assert procs.log("dashboard").count(f"recording the metrics of {source}\n") == 1
     rows = read_rrd(rrd)
     for actor in ("actor0", "actor1"):
         assert f"metrics/{actor}/batches_sent" in rows, sorted(rows)

@@ -452,7 +452,7 @@ def test_compose_file_runs_trains_checks_health_resumes_and_stops_cleanly(tmp_pa
         compose.up("router")
         compose.up("learner")
         actors = compose.up("actor")
-        compose.up("dashboard")
+        dashboard = compose.up("dashboard")
 
         def trained() -> dict[str, Any] | None:
             for name, proc in compose.procs.items():
@@ -479,6 +479,15 @@ def test_compose_file_runs_trains_checks_health_resumes_and_stops_cleanly(tmp_pa
         for actor in actors:
             index = index_from_hostname(compose.hostnames[actor])
             assert healthy[actor] == f"healthy: actor{index} is alive"
+
+        # Actors report every metrics_every_s: wait until the dashboard has them all.
+        wait_for(
+            lambda: all(
+                f"recording the metrics of actor{i}" in compose.log(dashboard[0]) for i in indices
+            ),
+            60,
+            "the dashboard recording both actors",
+        )
 
         # docker compose stop learner actor dashboard: each exits 0 within its grace.
         for name in ("dashboard", "actor", "learner"):

@@ -550,7 +550,7 @@ def test_scripted_oracle_succeeds_through_the_adapter(task: str, mode: str) -> N
             assert info["success"] and terminated, (seed, info)
             assert -float(steps) <= total <= 0.0
             if mode == "next_best_pose":
-                assert steps == (1 if task == "ReachPose-v1" else 4)
+                assert steps == (1 if task == "ReachPose-v1" else 3)
     finally:
         env.close()
 
@@ -599,3 +599,26 @@ def test_an_actor_steps_several_maniskill_envs_with_one_policy_call() -> None:
         assert not np.array_equal(first[0], first[1]) and not np.array_equal(first[1], first[2])
     finally:
         actor.close()
+
+
+@sim
+def test_next_best_pose_moves_the_arm_then_the_gripper(pick_pose) -> None:
+    """One action can go down to the cube and close on it: the fingers close only once
+    the arm has arrived (RLBench's MoveArmThenGripper). Closing while the arm moves
+    would shut the fingers above the cube."""
+    from envs.maniskill.oracles import PickCubeOracle
+
+    env = pick_pose
+    env.reset(seed=7)
+    above, at_cube, _, _ = PickCubeOracle()._waypoints(env)
+    position, q, _ = above
+    _, _, _, _, info = env.step(np.concatenate([position, q, [1.0]]))
+    assert not info["is_grasped"]
+    position, q, _ = at_cube
+    _, _, _, _, info = env.step(np.concatenate([position, q, [-1.0]]))
+    assert info["is_grasped"]
+    p1, _ = env.tcp_pose_at_base()
+    assert np.linalg.norm(p1 - position) < 0.01
+    # An unchanged gripper command adds no motion: the same pose again settles at once.
+    _, _, _, _, info = env.step(np.concatenate([position, q, [-1.0]]))
+    assert info["control_steps"] <= 3 and info["is_grasped"]

@@ -8,10 +8,12 @@ once per step with the env and returns the next action.
 
 - **ReachPose** ``next_best_pose``: the target pose itself. ``delta``: move
   straight at the target, at most 0.1 m and 0.099 rad a step.
-- **PickCube** (both modes) follows four waypoints: above the cube (5 cm)
+- **PickCube** (both modes) follows its waypoints: above the cube (5 cm)
   with the gripper open, down to the cube, close the gripper, carry the cube to
-  the goal. In ``next_best_pose`` each waypoint is one action; in ``delta``
-  the TCP is driven to each in turn and the script moves on within 5 mm.
+  the goal. In ``next_best_pose`` that is three actions, because an action
+  moves the arm first and then the gripper: above the cube, down to it and
+  close, carry. In ``delta`` the TCP is driven to each waypoint in turn and the
+  script moves on within 5 mm.
   :class:`PickCubeHover` does the same but stops ``hover_height`` above the
   goal, the policy that out-earned success under PickCube's raw dense reward.
 
@@ -124,7 +126,9 @@ class PickCubeOracle:
             self._stage, self._closing = 0, 0
             self._plan = self._waypoints(env)
         if env.action_mode == "next_best_pose":
-            position, q, gripper = self._plan[min(self._stage, len(self._plan) - 1)]
+            # Down-and-close is one action there: skip the open-gripper descent.
+            plan = [self._plan[0], *self._plan[2:]]
+            position, q, gripper = plan[min(self._stage, len(plan) - 1)]
             self._stage += 1
             return _action(position, q, gripper)
         position, q, gripper = self._plan[min(self._stage, len(self._plan) - 1)]

@@ -64,10 +64,13 @@ EndEffectorPoseViaPlanning):
   ``info["ik_converged"]`` says whether the solution reaches the command
   within ``position_tolerance`` and ``rotation_tolerance_deg``,
   ``info["ik_fraction"]`` how far along that path it gets (1 when converged).
-- the joint targets are held until the joints settle (every joint slower
-  than ``settle_speed``: the arm has arrived, or something blocks it), for at
-  most ``hold_steps`` control steps in all, the last of them through
-  ManiSkill's ``step``. Only that last step
+- the arm moves first, with the fingers as they were, then the gripper acts
+  (RLBench's ``MoveArmThenGripper``): so one action can go down to an object
+  and close on it. Each motion's joint targets are held until the joints
+  settle (every joint slower than ``settle_speed``: the arm or the fingers
+  have arrived, or something blocks them), for at most ``hold_steps``
+  control steps; an unchanged gripper command adds no motion. The action's
+  very last control step goes through ManiSkill's ``step``. Only that last step
   computes the observation, the reward and the task's success: the held
   steps before it run the physics alone (ManiSkill's ``_step_action``), which
   is most of what makes an action cheap.
@@ -129,6 +132,8 @@ ARM_JOINTS = 7
 
 _MIN_QUATERNION_NORM = 1e-8
 _L = POSE_ACTION_LAYOUT
+#: The gripper command of open fingers.
+_OPEN = 1.0
 
 
 def validate_pose_action(action: Any) -> np.ndarray:
@@ -273,6 +278,7 @@ class PoseActionEnv(gym.Env):
         self.max_episode_steps = max_episode_steps
         self._pending_seed = seed
         self._steps = 0
+        self._gripper = _OPEN
 
         # Direct sapien handles: on the CPU sim these read poses and joint
         # velocities in microseconds, where ManiSkill's batched structs cost
@@ -363,19 +369,28 @@ class PoseActionEnv(gym.Env):
     def _step_to_pose(self, a: np.ndarray) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         position, q, gripper = self._pose_target(a)
         solution = self._ik.solve(sapien.Pose(p=position, q=q), self._articulation.qpos)
-        command = np.array([*solution.qpos[:ARM_JOINTS], gripper], dtype=np.float32)
+        arm = solution.qpos[:ARM_JOINTS]
+        # The arm moves first with the gripper as it was, then the gripper acts.
+        motions = [np.array([*arm, self._gripper], dtype=np.float32)]
+        if gripper != self._gripper:
+            motions.append(np.array([*arm, gripper], dtype=np.float32))
+            self._gripper = gripper
         base = self.env.unwrapped
         control_steps = 0
-        step_action: np.ndarray | None = command
-        # Every held step but the last runs the physics only; see the module doc.
-        while control_steps < self.config.hold_steps - 1:
-            base._step_action(step_action)
-            base._elapsed_steps += 1
-            step_action = None
-            control_steps += 1
-            if self._settled():
-                break
-        obs, reward, terminated, truncated, info = self.env.step(step_action)
+        last: np.ndarray | None = None
+        for i, command in enumerate(motions):
+            # Each motion holds for at most hold_steps control steps; every one but the
+            # action's very last runs the physics only (see the module doc).
+            budget = self.config.hold_steps - (1 if i == len(motions) - 1 else 0)
+            last = command
+            for _ in range(budget):
+                base._step_action(last)
+                base._elapsed_steps += 1
+                last = None
+                control_steps += 1
+                if self._settled():
+                    break
+        obs, reward, terminated, truncated, info = self.env.step(last)
         info = _scalar_info(info)
         info["control_steps"] = control_steps + 1
         info["ik_converged"] = solution.converged
@@ -399,6 +414,7 @@ class PoseActionEnv(gym.Env):
         except Exception as err:
             raise RuntimeError(f"reset of ManiSkill task {self.task!r} failed: {err}") from err
         self._steps = 0
+        self._gripper = _OPEN  # every task starts with the fingers open
         return obs[0].numpy(), _scalar_info(info)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
