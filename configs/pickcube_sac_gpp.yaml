@@ -1,9 +1,10 @@
 # PickCube-v1 with SAC and the GPP pose head (gpp_pose_tanh), next-best-pose actions.
 # ManiSkill3 on the CPU sim (needs a Vulkan device, see README). An action is an
-# absolute TCP target pose in the base frame, held until the arm settles; the
-# head's translation lives in the task's workspace (where the cube and the goal
-# can be, plus 5 cm). A scripted policy solves it in 4 actions (above the cube,
-# down, close the gripper, carry it to the goal); episodes are 8 actions long.
+# absolute TCP target pose in the base frame: the arm moves there and settles,
+# then the gripper acts. The head's translation lives in the task's workspace
+# (where the cube and the goal can be, plus 5 cm). A scripted policy solves it in
+# 3 actions (above the cube; down to it and close; carry it to the goal);
+# episodes are 8 actions long.
 # The reward is ManiSkill's normalized dense reward minus 1, and success ends the
 # episode, so every action before success costs (docs/maniskill.md).
 # Train: bpp train --config configs/pickcube_sac_gpp.yaml

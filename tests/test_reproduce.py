@@ -63,6 +63,21 @@ def test_cells_order_and_commands() -> None:
         cells[-1].command(REPO, Path("runs/x"))
 
 
+def test_a_whole_grid_runs_through_the_service() -> None:
+    """``--mode launch``: every cell, ManiSkill ones included, is a ``bpp launch`` run."""
+    cells = make_cells("cpu", ["reachpose"], ["sac"], ["gpp", "bpp_exact"], [0, 1], mode="launch")
+    assert [c.run_id for c in cells] == [
+        f"reachpose-sac-{p}-s{s}-launch2" for s in (0, 1) for p in ("gpp", "bpp_exact")
+    ]
+    command = cells[1].command(REPO, Path("runs/x"), router="tcp/127.0.0.1:7000")
+    assert command[:7] == ["launch", "--actors", "2", "--router", "tcp/127.0.0.1:7000",
+                           "--config", "configs/reachpose_sac_bpp.yaml"]  # fmt: skip
+    config = load_config(REPO / "configs/reachpose_sac_bpp.yaml", cells[1].overrides(Path("x")))
+    assert config.total_steps == 20000 and config.env.action_mode == "next_best_pose"
+    with pytest.raises(ValueError, match="unknown mode 'fast'"):
+        make_cells("cpu", ["wahba"], ["sac"], ["gpp"], [0], mode="fast")  # type: ignore[arg-type]
+
+
 def test_make_cells_rejects_unknown_names() -> None:
     with pytest.raises(ValueError, match="unknown policy 'bpp'"):
         make_cells("cpu", ["wahba"], ["sac"], ["bpp"], [0])

@@ -4,6 +4,7 @@ Examples, from the repository root::
 
     python -m benchmarks.reproduce --tasks wahba --algos sac          # Wahba SAC, 5 seeds
     python -m benchmarks.reproduce --tasks wahba --launch-seeds 0     # + one bpp launch cell
+    python -m benchmarks.reproduce --tasks reachpose --algos sac --mode launch  # the service
     python -m benchmarks.reproduce --report                           # plots and table only
 """
 
@@ -49,6 +50,12 @@ def parser() -> argparse.ArgumentParser:
         help="also run Wahba SAC BPP-exact through bpp launch --actors 2 with these seeds",
     )
     p.add_argument(
+        "--mode",
+        default="train",
+        choices=["train", "launch"],
+        help="how every cell runs: bpp train (default) or bpp launch --actors 2",
+    )
+    p.add_argument(
         "--root", type=Path, default=REPO / "runs" / "reproduce", help="run directories' root"
     )
     p.add_argument(
@@ -72,7 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         cells = make_cells(
-            args.preset, args.tasks, args.algos, args.policies, args.seeds, args.launch_seeds
+            args.preset,
+            args.tasks,
+            args.algos,
+            args.policies,
+            args.seeds,
+            args.launch_seeds,
+            args.mode,
         )
     except ValueError as err:
         print(f"reproduce: error: {err}", file=sys.stderr)

@@ -82,12 +82,12 @@ _MANISKILL_SAC = [
     "checkpoint_every=5000",
     "log_every=2048",
 ]
-# ReachPose in next_best_pose mode: one action is one target pose, held for up
-# to 20 control steps, so a step costs ~8x a delta step (27 ms against 3.4 ms
-# of simulation here) and episodes are 10 actions long.
+# ReachPose in next_best_pose mode: one action is one target pose, held until the
+# arm settles (about 12 control steps), and episodes are 5 actions long. 20,000
+# actions is the budget of the task's target (success 0.8 for both heads).
 _REACHPOSE_SAC = [
-    "total_steps=15000",
-    "eval_every=1500",
+    "total_steps=20000",
+    "eval_every=2000",
     "eval_episodes=20",
     "checkpoint_every=2500",
     "log_every=500",
@@ -219,13 +219,18 @@ def make_cells(
     policies: Sequence[str],
     seeds: Sequence[int] | None,
     launch_seeds: Sequence[int] = (),
+    mode: Mode = "train",
 ) -> list[Cell]:
     """The cells in running order: by task, algorithm, seed, then policy.
 
-    ``seeds=None`` takes each task's default count (0..n-1). ``launch_seeds``
-    adds Wahba SAC BPP-exact launch cells after that task's SAC cells.
-    Unknown names raise ``ValueError`` listing the allowed ones.
+    ``seeds=None`` takes each task's default count (0..n-1). ``mode`` is how every
+    cell runs (``"launch"``: ``bpp launch --actors 2``). ``launch_seeds`` adds Wahba
+    SAC BPP-exact launch cells after that task's SAC cells, to set the service
+    beside single-process training. Unknown names raise ``ValueError`` listing the
+    allowed ones.
     """
+    if mode not in ("train", "launch"):
+        raise ValueError(f"unknown mode {mode!r}; allowed: train, launch")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
     for kind, given, allowed in (
@@ -244,7 +249,7 @@ def make_cells(
         for algo in algos:
             for seed in task_seeds:
                 for policy in policies:
-                    cells.append(Cell(preset, task, algo, policy, seed))  # type: ignore[arg-type]
+                    cells.append(Cell(preset, task, algo, policy, seed, mode))  # type: ignore[arg-type]
             if task == "wahba" and algo == "sac":
                 for seed in launch_seeds:
                     cells.append(Cell(preset, task, "sac", "bpp_exact", seed, "launch"))

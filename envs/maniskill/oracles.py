@@ -3,7 +3,7 @@
 They read the task's state (privileged: target, cube and goal poses) from the
 env, and act only through :meth:`PoseActionEnv.step` with 8-D pose actions, so
 they show that a task is solvable through our interfaces and give reference
-returns (tests, ``benchmarks/tasks.py``). One class per task; each is called
+returns (tests, ``python -m benchmarks.tasks``). One class per task; each is called
 once per step with the env and returns the next action.
 
 - **ReachPose** ``next_best_pose``: the target pose itself. ``delta``: move
