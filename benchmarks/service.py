@@ -454,7 +454,8 @@ def timed_learner(config_path: str, overrides: list[str], seconds: float, result
                 return True
             return False
 
-    config = load_config(config_path, overrides)
+    # Every update's weights go out (no learner.publish_hz bound): the broadcast of each.
+    config = load_config(config_path, ["learner.publish_hz=null", *overrides])
     stop = service_process("learner", config.threads)
     timer = threading.Timer(seconds, stop.set)
     timer.daemon = True

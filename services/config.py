@@ -205,6 +205,17 @@ class LearnerConfig(BaseModel):
     publish_every: int = Field(
         1, ge=1, description="Publish weights every this many policy updates."
     )
+    publish_hz: float | None = Field(
+        10.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="bpp learner: publish weights at most this many times a second, besides "
+        "every publish_every updates, so that the weights fan-out is at most weights bytes x "
+        "publish_hz x actors whatever the update rate (an actor that joins, or missed a "
+        "frame, asks weights/latest). null: every publish_every updates. bpp train (one "
+        "process) ignores it and publishes every publish_every updates, so that a run is "
+        "deterministic.",
+    )
     ingest_queue: int = Field(
         256,
         ge=1,

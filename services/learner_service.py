@@ -44,8 +44,20 @@ Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
 
     drain the queue into the learner (replay buffer / rollout)
     train what the schedule allows            SAC: a rate limiter; PPO: full rollouts
-    publish weights every learner.publish_every updates
+    publish weights every learner.publish_every updates, at most learner.publish_hz a second
     log, evaluate, checkpoint on their schedules (env steps consumed)
+
+**Weights** go out after every ``learner.publish_every`` updates, and no more
+often than ``learner.publish_hz`` times a second (the first weights, and the
+final ones, go out at once). So the fan-out, one frame per actor per publish,
+is at most ``weights bytes x publish_hz x actors`` however fast the learner
+trains; a version held back goes out on the first pass of the loop after the
+interval, trained on or not. ``bpp/<run>/weights/latest`` answers with the
+newest frame published (at most ``1 / publish_hz`` old), which an actor asks
+for when it joins and when no weights came for ``actor.weights_poll_s``.
+``bpp train`` runs without the time bound (``timed_publish=False``): its
+actor then acts with weights that depend on the update count alone, never on
+the wall clock, and a run is deterministic.
 
 **SAC's rate limiter** (as Reverb's): the gradient steps due are
 :attr:`bpp.algos.SAC.updates_due`, the schedule of ``sac.replay_ratio`` or
@@ -263,6 +275,8 @@ class LearnerService:
         spaces: ``(obs_shape, action_space)``; default :func:`env_spaces`.
         n_envs: envs per actor (SB3's per-vector-step schedule, PPO's rollout); default
             ``config.env.num_envs``.
+        timed_publish: apply ``learner.publish_hz`` (False: publish by the update count
+            alone, as ``bpp train`` does, so that a run is deterministic).
         evaluator: evaluates the current policy in-process (default: the run's eval envs,
             when ``learner.evaluate``); None with ``learner.evaluate`` off.
     """
@@ -275,6 +289,7 @@ class LearnerService:
         overwrite: bool = False,
         spaces: tuple[tuple[int, ...], gym.spaces.Box] | None = None,
         n_envs: int | None = None,
+        timed_publish: bool = True,
     ) -> None:
         self.config = config
         self.transport = transport
@@ -312,6 +327,9 @@ class LearnerService:
         self._eval_group: EnvGroup | None = None
         self._prober: Prober | None = None
         self._published: tuple[int, int] | None = None
+        hz = config.learner.publish_hz
+        self.publish_interval_s = 1.0 / hz if timed_publish and hz is not None else 0.0
+        self._published_at = -math.inf
         self._logged: tuple[int, int] | None = None  # (steps, updates) of the last train record
         self._start = time.monotonic()
         self._start_steps = 0
@@ -554,15 +572,20 @@ class LearnerService:
         return algo.n_updates - before
 
     def publish_weights(self) -> bool:
-        """Publish the current weights if ``publish_every`` updates passed since the last."""
+        """Publish the current weights if ``publish_every`` updates and ``publish_interval_s``
+        (``1 / learner.publish_hz``) passed since the last publish; the first always goes."""
         version = self.learner.version
         last = self._published
-        if last is not None and version - last[1] < self.config.learner.publish_every:
+        if last is not None and (
+            version - last[1] < self.config.learner.publish_every
+            or time.monotonic() - self._published_at < self.publish_interval_s
+        ):
             return False
         weights = self.learner.weights(incarnation=self.incarnation)
         frame = encode_weights(weights, self.config.run_id)
         self._timed(self.transport.publish_weights, frame)
         self._published = (self.incarnation, version)
+        self._published_at = time.monotonic()
         return True
 
     def metrics(self) -> dict[str, float]:
@@ -643,7 +666,8 @@ class LearnerService:
         start = self.steps if before is None else before
         self.drain()
         # Up to max_updates_per_pass updates a pass, in chunks of publish_every, each chunk's
-        # weights published: a bound on how long data and publishes wait for the loop.
+        # weights published if publish_hz allows: a bound on how long data and publishes wait
+        # for the loop. A pass with no update still publishes a version held back.
         updates = 0
         chunk = self.config.learner.publish_every
         most = self.config.learner.max_updates_per_pass

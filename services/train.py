@@ -12,7 +12,10 @@ SAC collects one vector step per iteration (``k = 1``), so the learner's
 schedule (``sac.replay_ratio``, or SB3's ``train_freq``/``gradient_steps``
 per vector step) interleaves with acting exactly as SB3's ``learn`` loop
 does; the services default to larger batches for the wire. PPO collects
-``n_steps`` and trains on each full rollout. Everything random is seeded
+``n_steps`` and trains on each full rollout. The learner publishes weights
+every ``learner.publish_every`` updates; ``learner.publish_hz``, a bound in
+wall-clock time for the service's fan-out, does not apply here, so the weights
+an actor acts with never depend on the clock. Everything random is seeded
 from ``config.seed``, so the same config gives the same numbers.
 
 Outputs are the learner service's (``run_dir = output_dir / run_id``):
@@ -133,6 +136,7 @@ def train(
         overwrite=overwrite,
         spaces=(actor.actor.obs_shape, actor.actor.action_space),
         n_envs=actor.actor.n_envs,
+        timed_publish=False,  # learner.publish_hz would make the run depend on the clock
     )
     if learner.extra_state:
         _restore_actor(actor, learner.extra_state)

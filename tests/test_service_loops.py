@@ -44,13 +44,15 @@ def config(tmp_path, algo="sac", **top):
 
 
 def pair(cfg, **learner_kw):
+    """An actor and a learner on one hub; the learner publishes by its update count alone
+    (``timed_publish=False``, as in ``bpp train``) unless ``learner_kw`` says otherwise."""
     hub = InProcessHub()
     actor = ActorService(cfg, InProcessTransport(cfg.run_id, hub), 0, threaded_outbox=False)
     learner = LearnerService(
         cfg,
         InProcessTransport(cfg.run_id, hub),
         spaces=(actor.actor.obs_shape, actor.actor.action_space),
-        **learner_kw,
+        **{"timed_publish": False, **learner_kw},
     )
     return hub, actor, learner
 

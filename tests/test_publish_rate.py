@@ -1,0 +1,136 @@
+"""``learner.publish_hz``: the learner's weights go out at most that often in the service,
+whatever its update rate, and ``bpp train`` is unaffected by it."""
+
+import itertools
+import json
+import time
+
+import pytest
+import torch
+
+from services.actor_service import ActorService
+from services.config import validate_config
+from services.learner_service import LearnerService
+from services.train import train
+from services.transport import InProcessHub, InProcessTransport
+from services.wire import decode_weights
+
+NET = {
+    "encoder": "pointnet",
+    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
+    "hidden": [8],
+}
+
+
+def config(tmp_path, publish_hz, run_id="rate", learner=None, **top):
+    return validate_config(
+        {
+            "run_id": run_id,
+            "seed": 4,
+            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
+            "algo": "sac",
+            "head": {"kind": "bpp_rotation"},
+            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 8, "net": NET},
+            "eval_every": 0,
+            "eval_episodes": 4,
+            "log_every": 1000,
+            "output_dir": str(tmp_path),
+            "progress": False,
+            "actor": {"steps_per_batch": 2},
+            "learner": {"publish_hz": publish_hz, **(learner or {})},
+            **top,
+        }
+    )
+
+
+#: Fields of a metrics record that measure time, not the run.
+TIMING = frozenset(
+    {"wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "loop_max_s",
+     "loop_recent_max_s", "put_max_s", "put_recent_max_s"}
+)  # fmt: skip
+
+
+class Service:
+    """An actor and a learner on one in-process hub, and every weights frame published."""
+
+    def __init__(self, cfg, **learner_kw):
+        hub = InProcessHub()
+        transport = InProcessTransport(cfg.run_id, hub)
+        self.actor = ActorService(cfg, transport, 0, threaded_outbox=False)
+        self.frames: list[bytes] = []
+        InProcessTransport(cfg.run_id, hub).subscribe_weights(self.frames.append)
+        self.learner = LearnerService(
+            cfg,
+            InProcessTransport(cfg.run_id, hub),
+            spaces=(self.actor.actor.obs_shape, self.actor.actor.action_space),
+            **learner_kw,
+        )
+        self.cfg = cfg
+
+    def versions(self) -> list[int]:
+        manifest = self.actor.manifest
+        return [decode_weights(f, self.cfg.run_id, manifest).version for f in self.frames]
+
+    def train(self, batches: int) -> None:
+        for _ in range(batches):
+            self.actor.step()
+            self.learner.step()
+
+
+def test_publish_hz_bounds_the_weights_frames_whatever_the_update_rate(tmp_path):
+    bounded = Service(config(tmp_path, publish_hz=1e-3, run_id="bounded"))
+    bounded.train(20)
+    assert bounded.learner.learner.version > 10  # many updates ...
+    assert bounded.versions() == [0]  # ... and one publish (the first), for 1000 s
+    bounded.learner.finish()  # the final weights go out at once
+    assert bounded.versions() == [0, bounded.learner.learner.version]
+
+    unbounded = Service(config(tmp_path, publish_hz=None, run_id="unbounded"))
+    unbounded.train(20)
+    version = unbounded.learner.learner.version
+    assert unbounded.versions() == list(range(version + 1))  # every update (publish_every 1)
+
+
+def test_a_version_held_back_goes_out_after_the_interval_without_a_new_update(tmp_path):
+    service = Service(config(tmp_path, publish_hz=1.0))
+    for _ in range(50):  # an update soon after a publish is held back for up to 1 s
+        service.train(1)
+        if service.versions()[-1] < service.learner.learner.version:
+            break
+    while service.learner.owed_updates():  # train what is due, without publishing
+        service.learner.train_due()
+    version = service.learner.learner.version
+    assert version > 0 and service.versions()[-1] < version
+    time.sleep(1.5 * service.learner.publish_interval_s)
+    assert service.learner.step() == 0  # no data, no update: the held-back version goes out
+    assert service.versions()[-1] == version
+
+
+def test_publish_every_still_applies_under_publish_hz(tmp_path):
+    cfg = config(tmp_path, publish_hz=1e6, learner={"publish_every": 4})
+    service = Service(cfg)
+    service.train(20)
+    versions = service.versions()
+    assert len(versions) > 2
+    assert all(b - a >= 4 for a, b in itertools.pairwise(versions)), versions
+
+
+def test_bpp_train_ignores_publish_hz(tmp_path):
+    torch.set_num_threads(1)
+    runs = {}
+    for name, hz in (("unbounded", None), ("bounded", 1e-3)):
+        cfg = config(tmp_path, publish_hz=hz, run_id=name, total_steps=96, eval_every=48)
+        summary = train(cfg)
+        lines = (tmp_path / name / "metrics.jsonl").read_text().splitlines()
+        records = [{k: v for k, v in json.loads(x).items() if k not in TIMING} for x in lines]
+        runs[name] = (summary["version"], json.dumps(summary["eval"]), records)
+    assert runs["bounded"][0] > 10
+    assert runs["bounded"] == runs["unbounded"]
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("inf"), float("nan")])
+def test_publish_hz_must_be_a_positive_finite_rate(tmp_path, bad):
+    from services.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"learner\.publish_hz"):
+        config(tmp_path, publish_hz=bad)
