@@ -48,9 +48,13 @@ restarted actor has a new ``actor_start``: the learner sees a new stream
 beginning at 0, not a replay.
 
 **Pacing** (``actor.max_unconsumed``). The learner acknowledges on
-``bpp/<run>/acks/<actor>``, to each actor alone, the last batch it took from
-that actor's stream; the actor waits while more than ``max_unconsumed`` of
-its batches are not yet taken by a learner that acknowledged within 2 s.
+``bpp/<run>/acks/<actor>``, to each actor alone, the last batch of that
+actor's stream it is done with (taken, or dropped by its queue: a dropped
+batch is never taken, so it must not hold the actor) and whether it takes data
+at all (not while SAC's rate limiter owes it updates). The actor waits while
+more than ``max_unconsumed`` of its batches are on their way to the learner
+or in its queue, or while the learner takes no data, as long as the learner
+acknowledged within 2 s.
 
 **A broken session.** If the outbox's put raises a ``BaseException`` (a
 Zenoh panic), the outbox logs it and stops, and :meth:`ActorService.run`
@@ -169,7 +173,8 @@ class ActorService:
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._last_metrics = 0.0
-        self.acked = -1  # our last batch the learner has taken
+        self.acked = -1  # our last batch the learner is done with (taken or dropped)
+        self.learner_taking = True  # whether the learner takes data (its last ack says)
         self._acked_at = -math.inf
         self.paced_s = 0.0  # time spent waiting for the learner (actor.max_unconsumed)
         self.learners: set[str] = set()  # learner tokens alive
@@ -230,23 +235,29 @@ class ActorService:
             _log.info("%s: learner %s is back; sending again", self.name, ident)
 
     def _on_acks(self, source: str, payload: bytes) -> None:
-        """Our acknowledgement: ``{"seq", "start"}``, the last batch taken from the stream
-        ``start`` (-1 and -1: none yet). One of another stream (our predecessor's) only
-        says that the learner is alive."""
+        """Our acknowledgement: ``{"seq", "start", "done", "taking"}``: the last batch the
+        learner is done with (``done``; taken or dropped) of the stream ``start`` (-1: none
+        yet), and whether it takes data now. One of another stream (our predecessor's) says
+        that the learner is alive, and whether it takes data. From a learner that sends no
+        ``done`` (an older one), ``seq``, the last batch taken, counts."""
         try:
             report = decode_metrics(payload, self.config.run_id, self.limits, source=self.name)
         except WireError as err:
             _log.warning("%s: rejected an acknowledgement: %s", self.name, err)
             return
-        seq, start = report.values.get("seq"), report.values.get("start")
+        values = report.values
+        done, start = values.get("done", values.get("seq")), values.get("start")
+        taking = values.get("taking", 1.0)
         with self._lock:
             self._acked_at = time.monotonic()
-            if seq is not None and start == self.actor_start and math.isfinite(seq):
-                self.acked = int(seq)
+            self.learner_taking = taking != 0.0
+            if done is not None and start == self.actor_start and math.isfinite(done):
+                self.acked = int(done)
 
     def wait_for_learner(self, stop: Any, ack_timeout_s: float = 2.0) -> None:
-        """Flow control: while more than ``actor.max_unconsumed`` of our batches are
-        waiting in a learner that acknowledged recently, wait; never for an absent one."""
+        """Flow control: while more than ``actor.max_unconsumed`` of our batches are on
+        their way to, or waiting in, a learner that acknowledged recently, or while that
+        learner takes no data, wait; never for an absent one."""
         window = self.config.actor.max_unconsumed
         if window is None:
             return
@@ -255,7 +266,8 @@ class ActorService:
             with self._lock:
                 ahead = self.seq - 1 - self.acked
                 live = time.monotonic() - self._acked_at < ack_timeout_s
-            if ahead <= window or not live:
+                taking = self.learner_taking
+            if (ahead <= window and taking) or not live:
                 break
             stop.wait(0.002)
         self.paced_s += time.monotonic() - start

@@ -293,9 +293,10 @@ class ActorConfig(BaseModel):
         None,
         ge=1,
         description="Flow control: wait while more than this many of the actor's batches "
-        "are not yet taken by a learner that acknowledged within the last 2 s (an absent "
-        "learner is never waited for). None: never wait; what the learner cannot take is "
-        "dropped and counted.",
+        "are on their way to, or waiting in, a learner that acknowledged within the last 2 s, "
+        "or while that learner takes no data (SAC's rate limiter); a batch the learner dropped "
+        "does not count. An absent learner is never waited for. None: never wait; what the "
+        "learner cannot take is dropped and counted.",
     )
     weights_poll_s: float = Field(
         1.0,

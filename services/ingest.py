@@ -6,7 +6,8 @@ Frames arrive on the transport's thread; :class:`Ingest` holds, under one lock,
   batches (``learner.ingest_queue``) and in bytes (``learner.ingest_bytes``, the
   frames' sizes summed; an empty queue takes one frame of any size);
 - the **books** of each sender: its streams, the batches received from it,
-  those lost on the way (gaps) and the last one the learner took;
+  those lost on the way (gaps), the last one the learner took and the last one
+  it is done with (taken, or dropped by its queue);
 - the run's **totals**: ``batches_received``, ``lost/gaps``, ``dropped/queue``
   and ``rejected/<reason>``, which cover every sender, forgotten ones too.
 
@@ -33,6 +34,12 @@ those beyond). A forgotten sender heard from again starts new books: a
 replay of its old frames is then not recognised, and its gaps restart from
 ``first_seq``.
 
+**Acknowledgements** (:meth:`Ingest.acks_due`, for actors that pace
+themselves): per live sender, the last batch taken from it, the last one the
+learner is *done* with (taken, or dropped undecoded by its queue: a dropped
+batch will never be taken, so a paced actor must not wait for it), and
+whether the learner is taking data at all (:attr:`Ingest.taking`).
+
 **Admission** (:meth:`Ingest.admit`, before the frame is decoded): a frame
 is refused if there is no room for a new sender; it is *dropped undecoded*
 (counted in ``dropped/queue``, its books advanced as if received) when the
@@ -53,12 +60,12 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from services.messages import TransitionBatch
 from services.wire import ACTOR_ID_PATTERN, TransitionHead
 
-__all__ = ["REPLAYED", "STREAMS_PER_SENDER", "TOO_MANY_SENDERS", "Ingest", "Sender"]
+__all__ = ["REPLAYED", "STREAMS_PER_SENDER", "TOO_MANY_SENDERS", "Ack", "Ingest", "Sender"]
 
 #: Streams (process starts) remembered per sender.
 STREAMS_PER_SENDER = 4
@@ -69,6 +76,27 @@ TOO_MANY_SENDERS = "too_many_senders"
 _ID = re.compile(ACTOR_ID_PATTERN)
 
 
+class Ack(NamedTuple):
+    """What the learner acknowledges to a paced actor (``bpp/<run>/acks/<actor>``).
+
+    ``start`` is the stream (``actor_start``) of the last batch the learner is done with,
+    ``done`` that batch's ``seq``, and ``seq`` the last batch of that stream it took (-1:
+    none yet; all three -1: nothing received from the actor yet). ``taking``: whether the
+    learner takes data now (not while SAC's rate limiter owes more than
+    ``learner.max_backlog`` updates, nor after ``total_steps``).
+    """
+
+    actor: str
+    seq: int
+    start: int
+    done: int
+    taking: bool
+
+
+def _pair(value: Any) -> tuple[int, int] | None:
+    return None if value is None else (int(value[0]), int(value[1]))
+
+
 @dataclass
 class Sender:
     """One sender's books.
@@ -76,14 +104,21 @@ class Sender:
     ``streams`` maps ``actor_start`` to the next ``seq`` expected, the stream
     heard from last at the end (``None``: a stream restored from a checkpoint
     of before streams had ids, which the next stream continues).
-    ``taken`` is ``(actor_start, seq)`` of the last batch the learner took.
+    ``taken`` is ``(actor_start, seq)`` of the last batch the learner took, ``done`` of the
+    last it is done with (taken, or dropped undecoded by its queue).
     """
 
     streams: dict[int | None, int] = field(default_factory=dict)
     received: int = 0
     gaps: int = 0
     taken: tuple[int, int] | None = None
+    done: tuple[int, int] | None = None
     heard: float = 0.0
+
+    def finish(self, start: int, seq: int) -> None:
+        """The learner is done with batch ``seq`` of stream ``start`` (taken or dropped)."""
+        if self.done is None or self.done[0] != start or seq > self.done[1]:
+            self.done = (start, seq)
 
     @property
     def next_seq(self) -> int:
@@ -128,7 +163,7 @@ class Ingest:
         self.actors_seen = 0  # senders the learner took a batch from (forgotten ones too)
         self.alive: set[str] = set()
         self.alive_untracked = 0
-        self._acks_sent: dict[str, tuple[tuple[int, int], float]] = {}
+        self._acks_sent: dict[str, tuple[Ack, float]] = {}
 
     # ---- the transport thread ---------------------------------------------------------
     def reject(self, reason: str) -> None:
@@ -155,7 +190,7 @@ class Ingest:
             if self._replayed(head):
                 self._reject(REPLAYED)
             else:
-                self._record(head)
+                self._record(head).finish(head.actor_start, head.seq)
                 self.dropped_queue += 1
             return False
 
@@ -173,8 +208,9 @@ class Ingest:
             if not self._make_room(head.actor_id):
                 self._reject(TOO_MANY_SENDERS)
                 return
-            self._record(head)
+            sender = self._record(head)
             if not self._room(nbytes):
+                sender.finish(head.actor_start, head.seq)
                 self.dropped_queue += 1
                 return
             self.queue.append((batch, nbytes))
@@ -212,7 +248,7 @@ class Ingest:
         self._acks_sent.pop(actor, None)
         self.senders_folded += 1
 
-    def _record(self, head: TransitionHead) -> None:
+    def _record(self, head: TransitionHead) -> Sender:
         sender = self.senders.get(head.actor_id)
         if sender is None:
             sender = self.senders[head.actor_id] = Sender()
@@ -230,6 +266,7 @@ class Ingest:
         self.batches_received += 1
         sender.heard = self.clock()
         self.senders.move_to_end(head.actor_id)
+        return sender
 
     def set_alive(self, ident: str, alive: bool) -> None:
         """A liveliness token ``alive/actor/<ident>`` appeared (True) or went (False)."""
@@ -268,6 +305,7 @@ class Ingest:
             if sender.taken is None:
                 self.actors_seen += 1
             sender.taken = (batch.actor_start, batch.seq)
+            sender.finish(batch.actor_start, batch.seq)
 
     def sweep(self) -> int:
         """Fold the senders without a liveliness token whose last batch is older than the
@@ -283,20 +321,26 @@ class Ingest:
                 self._fold(actor)
             return len(stale)
 
-    def acks_due(self, heartbeat_s: float) -> list[tuple[str, int, int]]:
-        """``(actor, seq, actor_start)`` for each live actor whose last taken batch changed
-        since its last acknowledgement, or whose last one is ``heartbeat_s`` old (``-1, -1``:
-        nothing taken from it yet); marked as sent."""
+    def acks_due(self, heartbeat_s: float) -> list[Ack]:
+        """The :class:`Ack` of each live actor whose acknowledgement changed since its last
+        one (or the learner started or stopped taking data), or whose last one is
+        ``heartbeat_s`` old; marked as sent."""
         now = self.clock()
         out = []
         with self.cond:
             for actor in sorted(self.alive):
                 sender = self.senders.get(actor)
-                taken = sender.taken if sender is not None and sender.taken else (-1, -1)
+                done = sender.done if sender is not None else None
+                if done is None:
+                    ack = Ack(actor, -1, -1, -1, self.taking)
+                else:
+                    taken = sender.taken
+                    seq = taken[1] if taken is not None and taken[0] == done[0] else -1
+                    ack = Ack(actor, seq, done[0], done[1], self.taking)
                 last = self._acks_sent.get(actor)
-                if last is None or last[0] != taken or now - last[1] >= heartbeat_s:
-                    self._acks_sent[actor] = (taken, now)
-                    out.append((actor, taken[1], taken[0]))
+                if last is None or last[0] != ack or now - last[1] >= heartbeat_s:
+                    self._acks_sent[actor] = (ack, now)
+                    out.append(ack)
         return out
 
     # ---- reports ------------------------------------------------------------------------
@@ -350,6 +394,7 @@ class Ingest:
                         "received": s.received,
                         "gaps": s.gaps,
                         "taken": list(s.taken) if s.taken is not None else None,
+                        "done": list(s.done) if s.done is not None else None,
                     }
                     for actor, s in self.senders.items()
                 },
@@ -374,7 +419,9 @@ class Ingest:
                     },
                     received=int(s["received"]),
                     gaps=int(s["gaps"]),
-                    taken=tuple(int(x) for x in s["taken"]) if s["taken"] is not None else None,
+                    taken=_pair(s["taken"]),
+                    # Before "done" was kept, what was taken is all that was known done.
+                    done=_pair(s.get("done", s["taken"])),
                     heard=now,
                 )
         else:  # one stream per actor, without an id

@@ -27,8 +27,9 @@ evaluation or a checkpoint counts) and ``loop_recent_max_s`` the longest
 since the last metrics; ``put_max_s`` and ``put_recent_max_s`` are the same
 for the longest single put (weights, an acknowledgement, metrics, a probe).
 Each live actor gets its own acknowledgement on ``bpp/<run>/acks/<actor>``
-(``{"seq", "start"}``: the last batch taken from it), when it changes and at
-least every :data:`ACK_HEARTBEAT_S`.
+(``{"seq", "start", "done", "taking"}``: the last batch taken from it, the
+last it is done with, taken or dropped, and whether the learner takes data
+now), when it changes and at least every :data:`ACK_HEARTBEAT_S`.
 
 **Updates.** Each update's losses and new parameters are checked
 (:meth:`services.learner.Learner.train_step`): a non-finite one is rolled
@@ -719,18 +720,19 @@ class LearnerService:
         self.publish_metrics(metrics)
 
     def publish_acks(self) -> int:
-        """Acknowledge, on ``bpp/<run>/acks/<actor>``, the last batch taken from each live
-        actor (``{"seq", "start"}``; ``-1, -1`` before any), for actors that pace themselves
-        (``actor.max_unconsumed``): when it changed, and every :data:`ACK_HEARTBEAT_S`
-        regardless, so that actors know a live learner is there before it took anything
-        from them. One frame of constant size per actor. Returns the frames sent."""
+        """Acknowledge, on ``bpp/<run>/acks/<actor>``, to each live actor that paces itself
+        (``actor.max_unconsumed``) its :class:`services.ingest.Ack`: ``{"seq", "start",
+        "done", "taking"}``, the last batch taken from it, its stream, the last batch the
+        learner is done with (taken, or dropped by its queue) and whether it takes data now
+        (1 or 0); when it changed, and every :data:`ACK_HEARTBEAT_S` regardless, so that
+        actors know a live learner is there before it took anything from them. One frame of
+        constant size per actor. Returns the frames sent."""
         due = self.ingest.acks_due(ACK_HEARTBEAT_S)
         now = time.time()
-        for actor, seq, start in due:
-            report = MetricsReport(
-                source=actor, step=self.steps, wall_time=now,
-                values={"seq": float(seq), "start": float(start)},
-            )  # fmt: skip
+        for actor, seq, start, done, taking in due:
+            values = {"seq": float(seq), "start": float(start), "done": float(done),
+                      "taking": float(taking)}  # fmt: skip
+            report = MetricsReport(source=actor, step=self.steps, wall_time=now, values=values)
             self._timed(
                 self.transport.put, "acks", actor, encode_metrics(report, self.config.run_id)
             )

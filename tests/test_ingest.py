@@ -154,10 +154,12 @@ def test_metrics_and_acks_stay_bounded_and_name_live_actors_first():
     assert m["senders"] == 4096 and m["senders_folded"] == 20_001 - 4096
     assert m["batches_received"] == 20_001
     ingest.mark_taken(ingest.pop())
-    assert ingest.acks_due(0.5) == [("actor1", -1, -1)]  # only live actors get acks
+    # Only live actors get acks. The queue was full: actor1's batch 0 was dropped, so the
+    # learner is done with it, and took nothing from it.
+    assert ingest.acks_due(0.5) == [("actor1", -1, 7, 0, True)]
     assert ingest.acks_due(0.5) == []  # unchanged: none until the heartbeat
     clock.t += 0.6
-    assert ingest.acks_due(0.5) == [("actor1", -1, -1)]
+    assert ingest.acks_due(0.5) == [("actor1", -1, 7, 0, True)]
     # A live token set is bounded too.
     for i in range(5000):
         ingest.set_alive(f"a{i}", True)
@@ -172,10 +174,33 @@ def test_acks_name_the_stream_and_follow_what_was_taken():
         offer(ingest, batch(seq=seq, start=5))
     ingest.mark_taken(ingest.pop())
     ingest.mark_taken(ingest.pop())
-    assert ingest.acks_due(10.0) == [("actor0", 1, 5)]
+    assert ingest.acks_due(10.0) == [("actor0", 1, 5, 1, True)]
     ingest.mark_taken(ingest.pop())
-    assert ingest.acks_due(10.0) == [("actor0", 2, 5)]
+    assert ingest.acks_due(10.0) == [("actor0", 2, 5, 2, True)]
     assert ingest.metrics(0)["actors_seen"] == 1
+
+
+def test_acks_count_a_dropped_batch_as_done_and_say_whether_the_learner_takes_data():
+    ingest = make()
+    ingest.set_alive("actor0", True)
+    offer(ingest, batch(seq=0, start=5))
+    ingest.mark_taken(ingest.pop())
+    ingest.taking = False  # the rate limiter: what arrives now is dropped
+    offer(ingest, batch(seq=1, start=5))
+    offer(ingest, batch(seq=2, start=5))
+    assert ingest.dropped_queue == 2
+    # Taken: 0; done with: up to 2 (dropped batches are never taken); not taking.
+    assert ingest.acks_due(10.0) == [("actor0", 0, 5, 2, False)]
+    ingest.taking = True
+    assert ingest.acks_due(10.0) == [("actor0", 0, 5, 2, True)]  # a change: sent at once
+    offer(ingest, batch(seq=3, start=5))
+    assert ingest.acks_due(10.0) == []  # queued, not done: nothing changed
+    ingest.mark_taken(ingest.pop())
+    assert ingest.acks_due(10.0) == [("actor0", 3, 5, 3, True)]
+    # A restarted actor's first batch is dropped: its stream is named, nothing taken from it.
+    ingest.taking = False
+    offer(ingest, batch(seq=0, start=6))
+    assert ingest.acks_due(10.0) == [("actor0", -1, 6, 0, False)]
 
 
 def test_the_books_survive_a_checkpoint_and_an_old_checkpoint_still_loads():
