@@ -46,6 +46,7 @@ Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
     drain the queue into the learner (replay buffer / rollout)
     train what the schedule allows            SAC: a rate limiter; PPO: full rollouts
     publish weights every learner.publish_every updates, at most learner.publish_hz a second
+    acknowledge each paced actor every learner.acks_every_s (between updates too)
     log, evaluate, checkpoint on their schedules (env steps consumed)
 
 **Weights** go out after every ``learner.publish_every`` updates, and no more
@@ -676,6 +677,7 @@ class LearnerService:
             done = self.train_due(max_updates=min(chunk, most - updates))
             updates += done
             self.publish_weights()
+            self.publish_acks_if_due()  # a long pass must not silence them (ACK_TIMEOUT)
             if done == 0:
                 break
         self.ingest.taking = not self.done and not (
@@ -699,9 +701,7 @@ class LearnerService:
                 self.evaluate()
             else:  # an evaluation actor evaluates; the dashboard still gets the probe
                 self.publish_probe()
-        if time.monotonic() - self._last_acks >= cfg.learner.acks_every_s:
-            self._last_acks = time.monotonic()
-            self.publish_acks()
+        self.publish_acks_if_due()
         if time.monotonic() - self._last_sweep >= SWEEP_EVERY_S:
             self._last_sweep = time.monotonic()
             self.ingest.sweep()
@@ -718,6 +718,17 @@ class LearnerService:
         metrics = self.metrics()
         self.log({"kind": "train", "step": self.steps, **metrics, "wall_s": self.elapsed()})
         self.publish_metrics(metrics)
+
+    def publish_acks_if_due(self) -> int:
+        """:meth:`publish_acks` if ``learner.acks_every_s`` passed since it last ran, else 0.
+
+        It runs between the updates of a pass too, so that a paced actor hears from the
+        learner at least every :data:`ACK_HEARTBEAT_S` plus an update, however many updates a
+        pass takes (an actor takes a learner silent for 2 s as gone)."""
+        if time.monotonic() - self._last_acks < self.config.learner.acks_every_s:
+            return 0
+        self._last_acks = time.monotonic()
+        return self.publish_acks()
 
     def publish_acks(self) -> int:
         """Acknowledge, on ``bpp/<run>/acks/<actor>``, to each live actor that paces itself

@@ -134,3 +134,41 @@ def test_publish_hz_must_be_a_positive_finite_rate(tmp_path, bad):
 
     with pytest.raises(ConfigError, match=r"learner\.publish_hz"):
         config(tmp_path, publish_hz=bad)
+
+
+def test_acks_keep_their_heartbeat_through_a_long_pass(tmp_path):
+    """A pass of the loop takes up to max_updates_per_pass updates (seconds on a busy CPU);
+    a paced actor takes a learner silent for 2 s as gone. So acknowledgements go out
+    between updates too, not only between passes."""
+    from services.learner_service import ACK_HEARTBEAT_S
+
+    class SlowLearner(LearnerService):
+        def train_due(self, max_updates: int = 16) -> int:
+            time.sleep(0.1)  # a slow update
+            return super().train_due(max_updates)
+
+    cfg = config(
+        tmp_path, publish_hz=None, learner={"max_updates_per_pass": 12},
+        actor={"steps_per_batch": 2, "max_unconsumed": 2},
+    )  # fmt: skip
+    hub = InProcessHub()
+    actor = ActorService(cfg, InProcessTransport(cfg.run_id, hub), 0, threaded_outbox=False)
+    acks: list[float] = []
+    InProcessTransport(cfg.run_id, hub).subscribe("acks", lambda *_: acks.append(time.monotonic()))
+    learner = SlowLearner(
+        cfg, InProcessTransport(cfg.run_id, hub),
+        spaces=(actor.actor.obs_shape, actor.actor.action_space),
+    )  # fmt: skip
+    for _ in range(8):  # 32 transitions: 24 updates owed after the warm-up of 8
+        actor.step()
+    learner.drain()
+    assert learner.owed_updates() >= 12
+    acks.clear()
+    began = time.monotonic()
+    assert learner.step() == 12
+    took = time.monotonic() - began
+    assert took >= 1.2
+    # Every heartbeat interval of the pass had an acknowledgement (give or take an update).
+    gaps = [b - a for a, b in itertools.pairwise([began, *acks])]
+    assert len(acks) >= int(took / (ACK_HEARTBEAT_S + 0.2)), (took, acks)
+    assert max(gaps) < ACK_HEARTBEAT_S + 0.5, gaps
