@@ -16,7 +16,8 @@ before collecting again, since the learner could not use more data of ``v``.
 The learner's weights are put with ``CongestionControl.DROP`` (a reader that
 stops must not stall the learner), so an actor that was slow may miss one:
 while it waits for newer weights, and whenever none came for
-``actor.weights_poll_s``, it asks ``weights/latest`` again.
+``actor.weights_poll_s``, it asks ``weights/latest`` again, naming the
+weights it has, so that only newer ones come back.
 
 **Without a learner.** The actor watches the learner's liveliness token
 (``bpp/<run>/alive/learner/*``). While none is alive, after one was, it keeps
@@ -351,7 +352,9 @@ class ActorService:
         if not due or gone:
             return False
         self.weights_polls += 1
-        payload = self.transport.fetch_weights(timeout_s=timeout_s)
+        # Only newer weights come back: unchanged ones are not sent again.
+        have = self.version if self.version >= (0, 0) else None
+        payload = self.transport.fetch_weights(timeout_s=timeout_s, newer_than=have)
         if payload is not None:
             self._on_weights(payload)
         return self._apply_newest()

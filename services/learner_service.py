@@ -56,7 +56,8 @@ is at most ``weights bytes x publish_hz x actors`` however fast the learner
 trains; a version held back goes out on the first pass of the loop after the
 interval, trained on or not. ``bpp/<run>/weights/latest`` answers with the
 newest frame published (at most ``1 / publish_hz`` old), which an actor asks
-for when it joins and when no weights came for ``actor.weights_poll_s``.
+for when it joins and when no weights came for ``actor.weights_poll_s``; to
+an actor that names the weights it has, only if they are newer.
 ``bpp train`` runs without the time bound (``timed_publish=False``): its
 actor then acts with weights that depend on the update count alone, never on
 the wall clock, and a run is deterministic.
@@ -585,7 +586,7 @@ class LearnerService:
             return False
         weights = self.learner.weights(incarnation=self.incarnation)
         frame = encode_weights(weights, self.config.run_id)
-        self._timed(self.transport.publish_weights, frame)
+        self._timed(self.transport.publish_weights, frame, (self.incarnation, version))
         self._published = (self.incarnation, version)
         self._published_at = time.monotonic()
         return True

@@ -30,7 +30,11 @@ that subscriber alone. So what the next frame supersedes (weights, acks,
 metrics, probes, and the replies of ``weights/latest``) goes ``DROP``: no
 reader can stall the learner's loop, and a reader that fell behind fetches
 the newest weights from ``weights/latest`` (an actor does so when no weights
-came for ``actor.weights_poll_s``). Transitions and episodes go ``BLOCK``, so
+came for ``actor.weights_poll_s``). Such a poll names the weights the actor
+has (``newer_than``), and the learner answers it only with newer ones: a
+learner that publishes rarely (PPO, a SAC learner waiting for data) would
+otherwise send every actor its whole weights frame every
+``actor.weights_poll_s``, unchanged. Transitions and episodes go ``BLOCK``, so
 that Zenoh never drops a batch silently. The actor never calls put on its own
 thread: it hands frames to an :class:`Outbox`, a bounded queue drained by a
 sender thread, which drops the *oldest* frame when full and counts it.
@@ -110,17 +114,24 @@ class Transport(abc.ABC):
 
     # ---- weights ------------------------------------------------------------------
     @abc.abstractmethod
-    def publish_weights(self, payload: bytes) -> None:
-        """Send a weights frame to every subscriber, and serve it as the latest to queries."""
+    def publish_weights(self, payload: bytes, stamp: tuple[int, int] | None = None) -> None:
+        """Send a weights frame to every subscriber, and serve it as the latest to queries;
+        ``stamp``, its ``(incarnation, version)``, lets :meth:`fetch_weights` ask for newer
+        weights only (the transport does not look inside frames)."""
 
     @abc.abstractmethod
     def subscribe_weights(self, handler: Callable[[bytes], None]) -> None:
         """Call ``handler(payload)`` for every weights frame published from now on."""
 
     @abc.abstractmethod
-    def fetch_weights(self, timeout_s: float) -> bytes | None:
+    def fetch_weights(
+        self, timeout_s: float, newer_than: tuple[int, int] | None = None
+    ) -> bytes | None:
         """The learner's latest weights frame, asked for now (for an actor that joins), or
-        None if no learner answered within ``timeout_s``."""
+        None if no learner answered within ``timeout_s``. With ``newer_than`` (the
+        ``(incarnation, version)`` the caller has), a learner whose latest weights are not
+        newer does not answer (None): unchanged weights are not sent again. A frame
+        published without a stamp is always an answer."""
 
     # ---- liveliness -----------------------------------------------------------------
     @abc.abstractmethod
@@ -134,6 +145,22 @@ class Transport(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None:
         """Undeclare everything and release the connection; idempotent."""
+
+
+def _newer(stamp: tuple[int, int] | None, than: tuple[int, int] | None) -> bool:
+    """Whether weights of ``stamp`` answer a query for weights newer than ``than``."""
+    return stamp is None or than is None or tuple(stamp) > tuple(than)
+
+
+def _stamp_parameter(value: str | None) -> tuple[int, int] | None:
+    """``"<incarnation>.<version>"`` (a query's ``newer_than``) as a pair; None if malformed:
+    then the query is answered in full, as one without it."""
+    if value is None:
+        return None
+    incarnation, sep, version = value.partition(".")
+    if not (sep and incarnation.isdigit() and version.isdigit()) or len(value) > 40:
+        return None
+    return int(incarnation), int(version)
 
 
 def _only(source: str, handler: FrameHandler) -> FrameHandler:
@@ -151,7 +178,7 @@ class InProcessHub:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.subscribers: dict[str, list[FrameHandler]] = {}
-        self.latest_weights: dict[str, bytes] = {}
+        self.latest_weights: dict[str, tuple[bytes, tuple[int, int] | None]] = {}
         self.tokens: set[str] = set()
         self.alive_watchers: list[tuple[str, AliveHandler]] = []
 
@@ -186,9 +213,9 @@ class InProcessTransport(Transport):
         with self.hub.lock:
             self.hub.subscribers.setdefault(f"{self.prefix}/{channel}", []).append(handler)
 
-    def publish_weights(self, payload: bytes) -> None:
+    def publish_weights(self, payload: bytes, stamp: tuple[int, int] | None = None) -> None:
         with self.hub.lock:
-            self.hub.latest_weights[self.run_id] = payload
+            self.hub.latest_weights[self.run_id] = (payload, stamp)
         self._deliver(f"{self.prefix}/weights", "", payload)
 
     def subscribe_weights(self, handler: Callable[[bytes], None]) -> None:
@@ -197,9 +224,12 @@ class InProcessTransport(Transport):
                 lambda _source, payload: handler(payload)
             )
 
-    def fetch_weights(self, timeout_s: float) -> bytes | None:
+    def fetch_weights(
+        self, timeout_s: float, newer_than: tuple[int, int] | None = None
+    ) -> bytes | None:
         with self.hub.lock:
-            return self.hub.latest_weights.get(self.run_id)
+            payload, stamp = self.hub.latest_weights.get(self.run_id, (None, None))
+        return payload if _newer(stamp, newer_than) else None
 
     def declare_alive(self, role: str, ident: str) -> None:
         key = f"{self.prefix}/alive/{role}/{ident}"
@@ -358,6 +388,7 @@ class ZenohTransport(Transport):
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._latest: bytes | None = None
+        self._latest_stamp: tuple[int, int] | None = None
         self._queryable: Any = None
         self._lock = threading.Lock()
         self._closed = False
@@ -398,9 +429,10 @@ class ZenohTransport(Transport):
         key = f"{self.prefix}/{channel}/{'*' if source is None else source}"
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
-    def publish_weights(self, payload: bytes) -> None:
+    def publish_weights(self, payload: bytes, stamp: tuple[int, int] | None = None) -> None:
         with self._lock:
             self._latest = payload
+            self._latest_stamp = stamp
             if self._queryable is None:
                 self._queryable = self.session.declare_queryable(
                     f"{self.prefix}/weights/latest", self._answer
@@ -410,8 +442,14 @@ class ZenohTransport(Transport):
 
     def _answer(self, query: Any) -> None:
         with self._lock:
-            latest = self._latest
-        if latest is not None:
+            latest, stamp = self._latest, self._latest_stamp
+        if latest is None:
+            return
+        try:
+            than = _stamp_parameter(query.parameters.get("newer_than"))
+        except Exception:  # parameters zenoh cannot read: answer as to a plain query
+            than = None
+        if _newer(stamp, than):
             query.reply(f"{self.prefix}/weights/latest", latest)
 
     def subscribe_weights(self, handler: Callable[[bytes], None]) -> None:
@@ -421,11 +459,16 @@ class ZenohTransport(Transport):
             )
         )
 
-    def fetch_weights(self, timeout_s: float) -> bytes | None:
+    def fetch_weights(
+        self, timeout_s: float, newer_than: tuple[int, int] | None = None
+    ) -> bytes | None:
+        selector = f"{self.prefix}/weights/latest"
+        if newer_than is not None:
+            selector += f"?newer_than={int(newer_than[0])}.{int(newer_than[1])}"
         # The reply takes the query's congestion control: DROP, so that a querier that
         # stopped reading cannot stall the learner's queryable.
         replies = self.session.get(
-            f"{self.prefix}/weights/latest",
+            selector,
             timeout=timeout_s,
             congestion_control=self._zenoh.CongestionControl.DROP,
         )

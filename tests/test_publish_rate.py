@@ -172,3 +172,39 @@ def test_acks_keep_their_heartbeat_through_a_long_pass(tmp_path):
     gaps = [b - a for a, b in itertools.pairwise([began, *acks])]
     assert len(acks) >= int(took / (ACK_HEARTBEAT_S + 0.2)), (took, acks)
     assert max(gaps) < ACK_HEARTBEAT_S + 0.5, gaps
+
+
+def test_weights_latest_answers_a_poll_only_with_newer_weights():
+    hub = InProcessHub()
+    learner, actor = InProcessTransport("run", hub), InProcessTransport("run", hub)
+    assert actor.fetch_weights(0.1) is None
+    learner.publish_weights(b"v3", (1, 3))
+    assert actor.fetch_weights(0.1) == b"v3"  # a joining actor: no stamp of its own
+    assert actor.fetch_weights(0.1, newer_than=(1, 3)) is None  # it has them: nothing sent
+    assert actor.fetch_weights(0.1, newer_than=(1, 2)) == b"v3"
+    assert actor.fetch_weights(0.1, newer_than=(0, 9)) == b"v3"  # a newer incarnation
+    assert actor.fetch_weights(0.1, newer_than=(2, 0)) is None  # a stale learner's
+    learner.publish_weights(b"unstamped")
+    assert actor.fetch_weights(0.1, newer_than=(9, 9)) == b"unstamped"
+
+
+def test_a_polling_actor_that_has_the_newest_weights_gets_no_frame(tmp_path):
+    """A learner that publishes rarely (PPO between rollouts, SAC waiting for data) was
+    sent every actor its whole weights frame every actor.weights_poll_s, unchanged."""
+    cfg = config(tmp_path, publish_hz=None, actor={"steps_per_batch": 2, "weights_poll_s": 0.05})
+    service = Service(cfg)
+    replies: list[bytes] = []
+    fetch = service.actor.transport.fetch_weights
+
+    def counted(*args, **kwargs):
+        got = fetch(*args, **kwargs)
+        if got is not None:
+            replies.append(got)
+        return got
+
+    service.actor.transport.fetch_weights = counted
+    service.actor.step()  # takes the learner's first weights (version 0)
+    for _ in range(3):
+        time.sleep(0.06)
+        assert not service.actor.poll_weights()
+    assert service.actor.weights_polls == 3 and replies == []

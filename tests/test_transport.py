@@ -161,3 +161,23 @@ def test_open_zenoh_waits_for_the_router_and_gives_up_in_time(free_port):
 def test_zenoh_config_refuses_a_missing_file(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         zenoh_config(TransportConfig(zenoh_config=tmp_path / "nope.json5"))
+
+
+def test_zenoh_weights_latest_answers_only_newer_weights_to_a_poll_that_names_its_own(free_port):
+    router = _router(free_port)
+    cfg = TransportConfig(connect=[f"tcp/127.0.0.1:{free_port}"])
+    learner = ZenohTransport.open("run", cfg, deadline_s=10)
+    actor = ZenohTransport.open("run", cfg, deadline_s=10)
+    try:
+        learner.publish_weights(b"v3", (1, 3))
+        assert wait_until(lambda: actor.fetch_weights(0.5) == b"v3", timeout_s=10)
+        assert actor.fetch_weights(0.5, newer_than=(1, 3)) is None
+        assert actor.fetch_weights(0.5, newer_than=(1, 2)) == b"v3"
+        assert actor.fetch_weights(0.5, newer_than=(0, 99)) == b"v3"
+        # A malformed parameter is a plain query: answered in full.
+        replies = actor.session.get("bpp/run/weights/latest?newer_than=x.1", timeout=0.5)
+        assert [r.ok.payload.to_bytes() for r in replies if r.ok is not None] == [b"v3"]
+    finally:
+        for t in (learner, actor):
+            t.close()
+        router.close()
