@@ -205,6 +205,17 @@ class LearnerConfig(BaseModel):
     publish_every: int = Field(
         1, ge=1, description="Publish weights every this many policy updates."
     )
+    publish_hz: float | None = Field(
+        10.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="bpp learner: publish weights at most this many times a second, besides "
+        "every publish_every updates, so that the weights fan-out is at most weights bytes x "
+        "publish_hz x actors whatever the update rate (an actor that joins, or missed a "
+        "frame, asks weights/latest). null: every publish_every updates. bpp train (one "
+        "process) ignores it and publishes every publish_every updates, so that a run is "
+        "deterministic.",
+    )
     ingest_queue: int = Field(
         256,
         ge=1,
@@ -282,9 +293,10 @@ class ActorConfig(BaseModel):
         None,
         ge=1,
         description="Flow control: wait while more than this many of the actor's batches "
-        "are not yet taken by a learner that acknowledged within the last 2 s (an absent "
-        "learner is never waited for). None: never wait; what the learner cannot take is "
-        "dropped and counted.",
+        "are on their way to, or waiting in, a learner that acknowledged within the last 2 s, "
+        "or while that learner takes no data (SAC's rate limiter); a batch the learner dropped "
+        "does not count. An absent learner is never waited for. None: never wait; what the "
+        "learner cannot take is dropped and counted.",
     )
     weights_poll_s: float = Field(
         1.0,

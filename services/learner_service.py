@@ -27,8 +27,9 @@ evaluation or a checkpoint counts) and ``loop_recent_max_s`` the longest
 since the last metrics; ``put_max_s`` and ``put_recent_max_s`` are the same
 for the longest single put (weights, an acknowledgement, metrics, a probe).
 Each live actor gets its own acknowledgement on ``bpp/<run>/acks/<actor>``
-(``{"seq", "start"}``: the last batch taken from it), when it changes and at
-least every :data:`ACK_HEARTBEAT_S`.
+(``{"seq", "start", "done", "taking"}``: the last batch taken from it, the
+last it is done with, taken or dropped, and whether the learner takes data
+now), when it changes and at least every :data:`ACK_HEARTBEAT_S`.
 
 **Updates.** Each update's losses and new parameters are checked
 (:meth:`services.learner.Learner.train_step`): a non-finite one is rolled
@@ -44,8 +45,22 @@ Main loop (:meth:`LearnerService.step`, run by :meth:`LearnerService.run`)::
 
     drain the queue into the learner (replay buffer / rollout)
     train what the schedule allows            SAC: a rate limiter; PPO: full rollouts
-    publish weights every learner.publish_every updates
+    publish weights every learner.publish_every updates, at most learner.publish_hz a second
+    acknowledge each paced actor every learner.acks_every_s (between updates too)
     log, evaluate, checkpoint on their schedules (env steps consumed)
+
+**Weights** go out after every ``learner.publish_every`` updates, and no more
+often than ``learner.publish_hz`` times a second (the first weights, and the
+final ones, go out at once). So the fan-out, one frame per actor per publish,
+is at most ``weights bytes x publish_hz x actors`` however fast the learner
+trains; a version held back goes out on the first pass of the loop after the
+interval, trained on or not. ``bpp/<run>/weights/latest`` answers with the
+newest frame published (at most ``1 / publish_hz`` old), which an actor asks
+for when it joins and when no weights came for ``actor.weights_poll_s``; to
+an actor that names the weights it has, only if they are newer.
+``bpp train`` runs without the time bound (``timed_publish=False``): its
+actor then acts with weights that depend on the update count alone, never on
+the wall clock, and a run is deterministic.
 
 **SAC's rate limiter** (as Reverb's): the gradient steps due are
 :attr:`bpp.algos.SAC.updates_due`, the schedule of ``sac.replay_ratio`` or
@@ -263,6 +278,8 @@ class LearnerService:
         spaces: ``(obs_shape, action_space)``; default :func:`env_spaces`.
         n_envs: envs per actor (SB3's per-vector-step schedule, PPO's rollout); default
             ``config.env.num_envs``.
+        timed_publish: apply ``learner.publish_hz`` (False: publish by the update count
+            alone, as ``bpp train`` does, so that a run is deterministic).
         evaluator: evaluates the current policy in-process (default: the run's eval envs,
             when ``learner.evaluate``); None with ``learner.evaluate`` off.
     """
@@ -275,6 +292,7 @@ class LearnerService:
         overwrite: bool = False,
         spaces: tuple[tuple[int, ...], gym.spaces.Box] | None = None,
         n_envs: int | None = None,
+        timed_publish: bool = True,
     ) -> None:
         self.config = config
         self.transport = transport
@@ -312,6 +330,9 @@ class LearnerService:
         self._eval_group: EnvGroup | None = None
         self._prober: Prober | None = None
         self._published: tuple[int, int] | None = None
+        hz = config.learner.publish_hz
+        self.publish_interval_s = 1.0 / hz if timed_publish and hz is not None else 0.0
+        self._published_at = -math.inf
         self._logged: tuple[int, int] | None = None  # (steps, updates) of the last train record
         self._start = time.monotonic()
         self._start_steps = 0
@@ -554,15 +575,20 @@ class LearnerService:
         return algo.n_updates - before
 
     def publish_weights(self) -> bool:
-        """Publish the current weights if ``publish_every`` updates passed since the last."""
+        """Publish the current weights if ``publish_every`` updates and ``publish_interval_s``
+        (``1 / learner.publish_hz``) passed since the last publish; the first always goes."""
         version = self.learner.version
         last = self._published
-        if last is not None and version - last[1] < self.config.learner.publish_every:
+        if last is not None and (
+            version - last[1] < self.config.learner.publish_every
+            or time.monotonic() - self._published_at < self.publish_interval_s
+        ):
             return False
         weights = self.learner.weights(incarnation=self.incarnation)
         frame = encode_weights(weights, self.config.run_id)
-        self._timed(self.transport.publish_weights, frame)
+        self._timed(self.transport.publish_weights, frame, (self.incarnation, version))
         self._published = (self.incarnation, version)
+        self._published_at = time.monotonic()
         return True
 
     def metrics(self) -> dict[str, float]:
@@ -643,7 +669,8 @@ class LearnerService:
         start = self.steps if before is None else before
         self.drain()
         # Up to max_updates_per_pass updates a pass, in chunks of publish_every, each chunk's
-        # weights published: a bound on how long data and publishes wait for the loop.
+        # weights published if publish_hz allows: a bound on how long data and publishes wait
+        # for the loop. A pass with no update still publishes a version held back.
         updates = 0
         chunk = self.config.learner.publish_every
         most = self.config.learner.max_updates_per_pass
@@ -651,6 +678,7 @@ class LearnerService:
             done = self.train_due(max_updates=min(chunk, most - updates))
             updates += done
             self.publish_weights()
+            self.publish_acks_if_due()  # a long pass must not silence them (ACK_TIMEOUT)
             if done == 0:
                 break
         self.ingest.taking = not self.done and not (
@@ -674,9 +702,7 @@ class LearnerService:
                 self.evaluate()
             else:  # an evaluation actor evaluates; the dashboard still gets the probe
                 self.publish_probe()
-        if time.monotonic() - self._last_acks >= cfg.learner.acks_every_s:
-            self._last_acks = time.monotonic()
-            self.publish_acks()
+        self.publish_acks_if_due()
         if time.monotonic() - self._last_sweep >= SWEEP_EVERY_S:
             self._last_sweep = time.monotonic()
             self.ingest.sweep()
@@ -694,19 +720,31 @@ class LearnerService:
         self.log({"kind": "train", "step": self.steps, **metrics, "wall_s": self.elapsed()})
         self.publish_metrics(metrics)
 
+    def publish_acks_if_due(self) -> int:
+        """:meth:`publish_acks` if ``learner.acks_every_s`` passed since it last ran, else 0.
+
+        It runs between the updates of a pass too, so that a paced actor hears from the
+        learner at least every :data:`ACK_HEARTBEAT_S` plus an update, however many updates a
+        pass takes (an actor takes a learner silent for 2 s as gone)."""
+        if time.monotonic() - self._last_acks < self.config.learner.acks_every_s:
+            return 0
+        self._last_acks = time.monotonic()
+        return self.publish_acks()
+
     def publish_acks(self) -> int:
-        """Acknowledge, on ``bpp/<run>/acks/<actor>``, the last batch taken from each live
-        actor (``{"seq", "start"}``; ``-1, -1`` before any), for actors that pace themselves
-        (``actor.max_unconsumed``): when it changed, and every :data:`ACK_HEARTBEAT_S`
-        regardless, so that actors know a live learner is there before it took anything
-        from them. One frame of constant size per actor. Returns the frames sent."""
+        """Acknowledge, on ``bpp/<run>/acks/<actor>``, to each live actor that paces itself
+        (``actor.max_unconsumed``) its :class:`services.ingest.Ack`: ``{"seq", "start",
+        "done", "taking"}``, the last batch taken from it, its stream, the last batch the
+        learner is done with (taken, or dropped by its queue) and whether it takes data now
+        (1 or 0); when it changed, and every :data:`ACK_HEARTBEAT_S` regardless, so that
+        actors know a live learner is there before it took anything from them. One frame of
+        constant size per actor. Returns the frames sent."""
         due = self.ingest.acks_due(ACK_HEARTBEAT_S)
         now = time.time()
-        for actor, seq, start in due:
-            report = MetricsReport(
-                source=actor, step=self.steps, wall_time=now,
-                values={"seq": float(seq), "start": float(start)},
-            )  # fmt: skip
+        for actor, seq, start, done, taking in due:
+            values = {"seq": float(seq), "start": float(start), "done": float(done),
+                      "taking": float(taking)}  # fmt: skip
+            report = MetricsReport(source=actor, step=self.steps, wall_time=now, values=values)
             self._timed(
                 self.transport.put, "acks", actor, encode_metrics(report, self.config.run_id)
             )
