@@ -12,7 +12,10 @@ SAC collects one vector step per iteration (``k = 1``), so the learner's
 schedule (``sac.replay_ratio``, or SB3's ``train_freq``/``gradient_steps``
 per vector step) interleaves with acting exactly as SB3's ``learn`` loop
 does; the services default to larger batches for the wire. PPO collects
-``n_steps`` and trains on each full rollout. Everything random is seeded
+``n_steps`` and trains on each full rollout. The learner publishes weights
+every ``learner.publish_every`` updates; ``learner.publish_hz``, a bound in
+wall-clock time for the service's fan-out, does not apply here, so the weights
+an actor acts with never depend on the clock. Everything random is seeded
 from ``config.seed``, so the same config gives the same numbers.
 
 Outputs are the learner service's (``run_dir = output_dir / run_id``):
@@ -26,7 +29,7 @@ run writes ``dashboard-<incarnation>.rrd``, which merges with the others when
 opened together), and served live with ``serve``.
 
 **Resume.** A checkpoint holds the learner (networks, optimizers, replay
-buffer or PPO counters), the actor's counters, generators and sequence
+buffer or PPO counters), the actor's counters, generators, stream id and sequence
 number, and the process's torch/numpy/python generator states. It is taken
 between loop iterations, where PPO's rollout is empty and every Wahba
 episode is finished, so a resumed Wahba run continues to the same numbers as
@@ -61,7 +64,11 @@ __all__ = ["dashboard_outputs", "train"]
 def _actor_state(service: ActorService) -> dict[str, Any]:
     return {
         "actor": service.actor.state_dict(),
-        "actor_service": {"seq": service.seq, "generator": service.generator.get_state()},
+        "actor_service": {
+            "seq": service.seq,
+            "actor_start": service.actor_start,
+            "generator": service.generator.get_state(),
+        },
         "rng": capture_rng_states(),
     }
 
@@ -69,6 +76,8 @@ def _actor_state(service: ActorService) -> dict[str, Any]:
 def _restore_actor(service: ActorService, state: dict[str, Any]) -> None:
     service.actor.load_state_dict(state["actor"])
     service.seq = int(state["actor_service"]["seq"])
+    # The same actor goes on: its stream too, so the learner's books see no restart.
+    service.actor_start = int(state["actor_service"].get("actor_start", service.actor_start))
     service.generator.set_state(state["actor_service"]["generator"])
     restore_rng_states(state["rng"])
 
@@ -127,6 +136,7 @@ def train(
         overwrite=overwrite,
         spaces=(actor.actor.obs_shape, actor.actor.action_space),
         n_envs=actor.actor.n_envs,
+        timed_publish=False,  # learner.publish_hz would make the run depend on the clock
     )
     if learner.extra_state:
         _restore_actor(actor, learner.extra_state)

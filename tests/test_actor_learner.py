@@ -280,3 +280,14 @@ def test_warm_up_actions_are_the_heads_kind_of_rotation(kind):
     else:
         assert np.allclose(norms, 1.0, atol=1e-6)
         assert (a[:, 0] >= 0).all() == (kind == "gpp_tangent")
+
+
+@pytest.mark.parametrize(
+    ("kind", "slot"), [("bpp_rotation", (0, 4)), ("gpp_tangent", (0, 4)), ("gpp_rotation", None)]
+)
+def test_learner_checks_unit_quaternions_of_the_heads_that_act_with_them(kind, slot):
+    """The tangent head's exponential map gives unit quaternions, as a Bingham's samples are;
+    a batch off the unit sphere from either is refused (GPP's raw 4-vector is not checked)."""
+    from services.learner_service import quaternion_slot
+
+    assert quaternion_slot(tiny(kind=kind)) == slot

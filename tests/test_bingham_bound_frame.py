@@ -47,7 +47,7 @@ def _entropy_gradient(head: BinghamRotationHead, v: torch.Tensor) -> torch.Tenso
     return v.grad[:, :3]
 
 
-def test_the_default_bound_has_an_entropy_gradient_at_the_cap():
+def test_the_restoring_bound_has_an_entropy_gradient_at_the_cap():
     """SAC's entropy term must be able to move z back from the cap: a policy whose largest
     dispersion sits there (entropy far below the target) gets a gradient that lowers |z|.
     The paper's clamp gives exactly zero there."""

@@ -273,7 +273,8 @@ def test_the_recording_switch_and_determinism(tmp_path):
     train(on)
     train(off)
     assert (on.run_dir / "dashboard.rrd").exists() and not (off.run_dir / "dashboard.rrd").exists()
-    timing = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s")
+    timing = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "loop_max_s",
+              "loop_recent_max_s", "put_max_s", "put_recent_max_s")  # fmt: skip
 
     def records(run_dir):
         lines = (run_dir / "metrics.jsonl").read_text().splitlines()
@@ -336,6 +337,8 @@ def test_bpp_dashboard_saves_a_running_service(procs, tmp_path, free_port):
     assert launch.returncode == 0, procs.log("launch")
     assert procs.stop("dashboard", timeout_s=20.0) == 0, procs.log("dashboard")
     assert "dashboard: closed" in procs.log("dashboard")
+    for source in ("actor0", "actor1", "learner"):
+        assert procs.log("dashboard").count(f"recording the metrics of {source}\n") == 1
     rows = read_rrd(rrd)
     for actor in ("actor0", "actor1"):
         assert f"metrics/{actor}/batches_sent" in rows, sorted(rows)

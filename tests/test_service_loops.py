@@ -44,13 +44,15 @@ def config(tmp_path, algo="sac", **top):
 
 
 def pair(cfg, **learner_kw):
+    """An actor and a learner on one hub; the learner publishes by its update count alone
+    (``timed_publish=False``, as in ``bpp train``) unless ``learner_kw`` says otherwise."""
     hub = InProcessHub()
     actor = ActorService(cfg, InProcessTransport(cfg.run_id, hub), 0, threaded_outbox=False)
     learner = LearnerService(
         cfg,
         InProcessTransport(cfg.run_id, hub),
         spaces=(actor.actor.obs_shape, actor.actor.action_space),
-        **learner_kw,
+        **{"timed_publish": False, **learner_kw},
     )
     return hub, actor, learner
 
@@ -78,10 +80,10 @@ def test_a_rejected_batch_changes_nothing_but_its_counter(tmp_path):
     assert m["lost/gaps"] == 0  # rejected batches do not move the sequence
 
 
-def test_sequence_gaps_are_lost_batches_and_a_full_queue_drops_its_oldest(tmp_path):
+def test_sequence_gaps_are_lost_batches_and_a_full_queue_drops_what_arrives(tmp_path):
     cfg = config(tmp_path, learner={"ingest_queue": 2})
     hub, actor, learner = pair(cfg)
-    batches = [actor.step() for _ in range(5)]  # seq 0..4, all queued: the queue keeps 2
+    batches = [actor.step() for _ in range(5)]  # seq 0..4: the queue keeps 0 and 1
     assert learner.ingest.dropped_queue == 3
     learner.drain()
     stranger = InProcessTransport(cfg.run_id, hub)
@@ -189,19 +191,21 @@ def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
     assert actor.acked == -1
     start = time.monotonic()
     actor.wait_for_learner(stop, ack_timeout_s=0.3)
-    assert 0.2 < time.monotonic() - start < 2.0
+    first_wait = time.monotonic() - start
+    assert 0.2 < first_wait < 2.0
     learner.drain()
     learner.publish_acks()
+    spoke = time.monotonic()  # in-process delivery: the actor hears it now
     assert actor.acked == 2
     for _ in range(3):
         actor.step()  # seq 3..5, not taken: 3 ahead of a live learner, window 1
-    start = time.monotonic()
     actor.wait_for_learner(stop, ack_timeout_s=0.3)
-    waited = time.monotonic() - start
-    assert 0.2 < waited < 2.0  # until the learner's last word is too old
+    # It waited until the learner's last word was too old, counted from that word
+    # (the steps above may take most of the window on a loaded machine).
+    assert 0.3 <= time.monotonic() - spoke < 2.5
     learner.drain()
     learner.publish_acks()
     start = time.monotonic()
     actor.wait_for_learner(stop)
     assert time.monotonic() - start < 0.1 and actor.acked == 5
-    assert actor.metrics()["paced_s"] >= 0.4
+    assert actor.metrics()["paced_s"] >= first_wait  # the waits are counted

@@ -29,7 +29,8 @@ NET = {
 }
 #: Fields of a metrics record that measure time, not the run, and the learner's
 #: incarnation (one more after each resume).
-TIMING = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "incarnation")
+TIMING = ("wall_s", "steps_per_s", "env_steps_per_s", "updates_per_s", "incarnation",
+          "loop_max_s", "loop_recent_max_s", "put_max_s", "put_recent_max_s")  # fmt: skip
 #: The learning test: Wahba over all of SO(3) (target angles up to MAX_ANGLE degrees),
 #: LEARN_STEPS env steps of one env with LEARN_MATCHES vector pairs, SAC with LEARN_SAC.
 MAX_ANGLE = 180.0
@@ -160,25 +161,33 @@ def test_resume_of_a_bingham_run_from_before_z_bound_and_frame_keeps_its_paramet
     tmp_path,
 ):
     """A checkpoint without ``head.z_bound``, ``head.frame`` and ``head.frame_offset`` clamped z
-    and took Gram-Schmidt of the raw outputs: resuming it under the new defaults is refused
-    (the message names the head), resuming with the old values goes on; a new field of SAC
-    whose default keeps the old behaviour (``sac.alpha_learning_rate``) is not a change."""
+    and took Gram-Schmidt of the raw outputs: resuming it with another bound is refused (the
+    message names the head); resuming with the defaults, which are still the paper's map,
+    goes on, as does a new field of SAC whose default keeps the old behaviour
+    (``sac.alpha_learning_rate``)."""
     torch.set_num_threads(1)
-    old = tiny(tmp_path, "sac", total_steps=32).model_dump()
-    old["head"].update(z_bound="clamp", frame="gram_schmidt", frame_offset=0.0)
-    train(RunConfig.model_validate(old))
+    train(tiny(tmp_path, "sac", total_steps=32))
     (document,) = (tmp_path / "run" / "checkpoints").glob("step_*/state.json")
     saved = json.loads(document.read_text())
     for key in ("z_bound", "frame", "frame_offset"):
         del saved["metadata"]["config"]["head"][key]
     del saved["metadata"]["config"]["sac"]["alpha_learning_rate"]
     document.write_text(json.dumps(saved))
-    new = tiny(tmp_path, "sac", total_steps=64)
-    assert (new.head.z_bound, new.head.frame, new.head.frame_offset) != ("clamp", "gram_schmidt", 0)
+    restoring = tiny(
+        tmp_path, "sac", total_steps=64, head={"kind": "bpp_rotation", "z_bound": "restoring"}
+    )
     with pytest.raises(ConfigError, match="differs from the checkpointed run in head"):
-        train(new, resume=True)
-    old["total_steps"] = 64
-    assert train(RunConfig.model_validate(old), resume=True)["steps"] == 64
+        train(restoring, resume=True)
+    polar = tiny(tmp_path, "sac", total_steps=64, head={"kind": "bpp_rotation", "frame": "polar"})
+    with pytest.raises(ConfigError, match="differs from the checkpointed run in head"):
+        train(polar, resume=True)
+    new = tiny(tmp_path, "sac", total_steps=64)
+    assert (new.head.z_bound, new.head.frame, new.head.frame_offset) == (
+        "clamp",
+        "gram_schmidt",
+        0.0,
+    )
+    assert train(new, resume=True)["steps"] == 64
 
 
 def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):

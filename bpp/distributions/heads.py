@@ -19,7 +19,10 @@ kind                       n_params  action_dim  what
 
 Pose kinds with ``gripper=False`` have 25 (BPP), 14 (GPP) or 12 (tangent)
 params and 7-D actions; :mod:`bpp.distributions.pose` explains the counts and
-the layouts, :mod:`bpp.distributions.tangent` the tangent head.
+the layouts, :mod:`bpp.distributions.tangent` the tangent head. Their
+translation lives in ``[translation_low, translation_high]`` (default
+``[-1, 1]^3``; ``next_best_pose`` tasks pass their workspace), their gripper in
+``[-1, 1]``.
 """
 
 from __future__ import annotations
@@ -92,6 +95,8 @@ def make_head(
     low: Sequence[float] | Tensor | float | None = None,
     high: Sequence[float] | Tensor | float | None = None,
     gripper: bool = True,
+    translation_low: Sequence[float] | Tensor | float | None = None,
+    translation_high: Sequence[float] | Tensor | float | None = None,
     z_max: float = 500.0,
     normalizer: str = "exact",
     rsample_grad: str = "unbiased",
@@ -110,6 +115,8 @@ def make_head(
         low, high: action bounds, only for ``gaussian`` (optional) and
             ``tanh_gaussian`` (required).
         gripper: pose kinds only: include the gripper part.
+        translation_low, translation_high: pose kinds only: the translation's
+            box (both or neither; default ``[-1, 1]^3``).
         z_max, normalizer, rsample_grad, mode_first, align_samples, z_bound, frame,
             frame_offset: Bingham kinds only (see :class:`BinghamRotationHead`).
 
@@ -121,11 +128,18 @@ def make_head(
         raise ValueError(f"unknown head kind {kind!r}; allowed kinds: {', '.join(HEAD_KINDS)}")
     if kind not in _BOX_KINDS and (low is not None or high is not None):
         raise ValueError(
-            f"head kind {kind!r} takes no action bounds; rotation and pose heads define "
-            "their own (pose translation and gripper live in (-1, 1) when squashed)"
+            f"head kind {kind!r} takes no action bounds; rotation heads define their own "
+            "and pose kinds take translation_low and translation_high"
         )
     if kind not in _POSE_KINDS and not gripper:
         raise ValueError(f"gripper=False only applies to pose kinds, not {kind!r}")
+    if (translation_low is None) != (translation_high is None):
+        raise ValueError("give both translation_low and translation_high, or neither")
+    if kind not in _POSE_KINDS and translation_low is not None:
+        raise ValueError(f"translation bounds only apply to pose kinds, not {kind!r}")
+    box: dict[str, Sequence[float] | Tensor | float] = {}
+    if translation_low is not None and translation_high is not None:
+        box = {"translation_low": translation_low, "translation_high": translation_high}
     bingham_options = {
         "z_max": z_max,
         "normalizer": normalizer,
@@ -164,14 +178,20 @@ def make_head(
     elif kind == "gpp_tangent":
         head = TangentGaussianRotationHead()
     elif kind in ("bpp_pose", "bpp_pose_tanh"):
-        head = BPPPoseHead(squash=kind == "bpp_pose_tanh", gripper=gripper)
-        # The pose head's own arguments are the paper-era options; its rotation part
-        # (19 parameters whatever the options) is built with all of them.
-        head.rotation = BinghamRotationHead(**bingham_options)  # type: ignore[arg-type]
+        head = BPPPoseHead(
+            squash=kind == "bpp_pose_tanh",
+            gripper=gripper,
+            **box,
+            **bingham_options,  # type: ignore[arg-type]
+        )
     elif kind in ("gpp_tangent_pose", "gpp_tangent_pose_tanh"):
-        head = GPPTangentPoseHead(squash=kind == "gpp_tangent_pose_tanh", gripper=gripper)
+        head = GPPTangentPoseHead(
+            squash=kind == "gpp_tangent_pose_tanh",
+            gripper=gripper,
+            **box,
+        )
     else:
-        head = GPPPoseHead(squash=kind == "gpp_pose_tanh", gripper=gripper)
+        head = GPPPoseHead(squash=kind == "gpp_pose_tanh", gripper=gripper, **box)
     if action_dim is not None and action_dim != head.action_dim:
         raise ValueError(
             f"head kind {kind!r} produces {head.action_dim}-D actions, but action_dim={action_dim}"
