@@ -23,7 +23,7 @@ LAST_RUN = $(notdir $(lastword $(sort $(STARTED))))
 # pyproject.toml's requires-python.
 PY_SUPPORTED := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] < (3, 13))
 
-.PHONY: setup run train resume test lint bench clean
+.PHONY: setup run train resume test test-fast lint ruff typecheck bench clean
 
 setup: $(STAMP) $(VULKAN) $(CHROMIUM) $(KERNELS)
 
@@ -90,8 +90,21 @@ resume: setup
 test: setup
 	$(PY) -m pytest
 
-lint: setup
+# Everything but the tests marked slow (learning runs, multi-process tests of over 20 s)
+# and sim (ManiSkill on SAPIEN).
+test-fast: setup
+	$(PY) -m pytest -m "not slow and not sim"
+
+# What .pre-commit-config.yaml runs too: ruff's lint rules, its formatter (the Python
+# blocks of the Markdown files included) and mypy on bpp/ and services/ (pyproject.toml).
+lint: ruff typecheck
+
+ruff: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+typecheck: setup
+	$(PY) -m mypy
 
 bench: setup
 	$(PY) benchmarks/normalizer.py
@@ -100,4 +113,4 @@ bench: setup
 	$(PY) benchmarks/action_cost.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
