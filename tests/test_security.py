@@ -275,6 +275,7 @@ def test_access_control_per_role(router, files):
 
 
 # ---- bpp launch --secure -----------------------------------------------------------------
+@pytest.mark.slow
 def test_secure_launch_trains(tmp_path, free_port):
     net = {"encoder": "pointnet", "pointnet": {"conv_widths": [8], "head_widths": [8],
            "features_dim": 8}, "hidden": [8]}  # fmt: skip
@@ -347,6 +348,7 @@ class _SecureMetrics:
         self.session.close()
 
 
+@pytest.mark.slow
 def test_secure_launch_actor_drops_and_counts_batches_while_the_learner_is_down(
     tmp_path, free_port
 ):

@@ -12,6 +12,7 @@ from service_procs import metrics_records, wait_for, write_config
 pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
 
+@pytest.mark.slow
 def test_router_learner_and_two_actors_train_together(procs, tmp_path, free_port):
     endpoint = f"tcp/127.0.0.1:{free_port}"
     config = write_config(tmp_path / "c.yaml", "duo", tmp_path / "runs")
@@ -47,6 +48,7 @@ def test_router_learner_and_two_actors_train_together(procs, tmp_path, free_port
     assert "actor actor0 joined" in procs.log("learner")
 
 
+@pytest.mark.slow
 def test_two_runs_on_one_router_never_see_each_other(procs, tmp_path, free_port):
     endpoint = f"tcp/127.0.0.1:{free_port}"
     link = ["--set", f"transport.connect=[{endpoint}]"]
@@ -76,6 +78,7 @@ def test_two_runs_on_one_router_never_see_each_other(procs, tmp_path, free_port)
         assert f"actor{other} joined" not in log
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_resume_continues_versions_and_incarnation(
     procs, tmp_path, free_port
 ):

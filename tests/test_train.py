@@ -177,6 +177,7 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make, for the README's commands")
 def test_make_resume_continues_an_interrupted_make_run(tmp_path, free_port):
     """The README's recovery path: ``make run`` (the service), Ctrl-C after a checkpoint,
