@@ -6,8 +6,9 @@ The learner owns the algorithm state (:class:`bpp.algos.SAC` or
 **Schedules.** SAC: every transition counts towards SB3's schedule
 (``learning_starts``, ``train_freq``, ``gradient_steps``), and
 :meth:`Learner.train_step` takes all the gradient steps that are due
-(:attr:`bpp.algos.SAC.updates_due`). PPO: a rollout is ``n_steps`` steps of
-each of ``n_envs`` envs; :meth:`Learner.train_step` trains once it is full.
+(:attr:`bpp.algos.SAC.updates_due`, the ``owed`` of :attr:`Learner.rate_limiter`).
+PPO: a rollout is ``n_steps`` steps of each of ``n_envs`` envs;
+:meth:`Learner.train_step` trains once it is full.
 
 **Stale PPO data.** PPO is on-policy: a batch more than ``ppo.max_policy_lag``
 versions behind the learner (by default, any batch not of its current
@@ -48,7 +49,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from bpp.algos import PPO, SAC
+from bpp.algos import PPO, SAC, RateLimiter
 from services.config import ConfigError, RunConfig
 from services.messages import TransitionBatch, Weights, to_flat
 from services.policy import build_head, ppo_state_independent
@@ -111,7 +112,7 @@ class Learner:
         if config.algo == "sac":
             self.algo = SAC(
                 self.obs_shape, head, config.sac, n_envs=n_envs, seed=config.seed,
-                device=self.device,
+                device=self.device, error_buffer=config.learner.max_backlog,
             )  # fmt: skip
         else:
             self.algo = PPO(
@@ -134,6 +135,12 @@ class Learner:
         self._tensors: tuple[int, list[torch.Tensor], list[tuple[str, torch.Tensor]]] | None
         self._tensors = None
         self._weights: Weights | None = None
+
+    @property
+    def rate_limiter(self) -> RateLimiter | None:
+        """SAC's rate limiter (its error buffer is ``learner.max_backlog``); None for PPO,
+        which trains on full rollouts instead."""
+        return self.algo.rate_limiter if isinstance(self.algo, SAC) else None
 
     @property
     def version(self) -> int:

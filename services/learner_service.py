@@ -62,11 +62,12 @@ an actor that names the weights it has, only if they are newer.
 actor then acts with weights that depend on the update count alone, never on
 the wall clock, and a run is deterministic.
 
-**SAC's rate limiter** (as Reverb's): the gradient steps due are
-:attr:`bpp.algos.SAC.updates_due`, the schedule of ``sac.replay_ratio`` or
-``train_freq``/``gradient_steps`` applied to the transitions received from
-all actors. The learner waits for data when it is ahead, and takes no more
-data while it owes more than ``learner.max_backlog`` steps: then the batches
+**SAC's rate limiter** (:class:`bpp.algos.RateLimiter`, Reverb's
+``SampleToInsertRatio``): the gradient steps due are its ``owed``, the
+schedule of ``sac.replay_ratio`` or ``train_freq``/``gradient_steps`` applied
+to the transitions received from all actors. The learner waits for data when
+it is ahead, and takes no more data while it owes more than
+``learner.max_backlog`` steps (its error buffer): then the batches
 that arrive are dropped undecoded (``dropped/queue``), so the replay ratio
 holds and the data the learner could not use is counted. A pass takes at
 most ``learner.max_updates_per_pass`` updates. The ratio
@@ -531,23 +532,29 @@ class LearnerService:
         return self.wall_s + time.monotonic() - self._start
 
     def owed_updates(self) -> int:
-        """SAC: gradient steps the schedule asks for and the learner has not taken yet."""
-        algo = self.learner.algo
-        return max(algo.updates_due, 0) if self.config.algo == "sac" else 0
+        """SAC: gradient steps the rate limiter asks for and the learner has not taken yet."""
+        limiter = self.learner.rate_limiter
+        return limiter.owed if limiter is not None else 0
+
+    def _limiter_takes_data(self) -> bool:
+        """Whether the rate limiter lets the learner take data (always, with none)."""
+        limiter = self.learner.rate_limiter
+        return limiter is None or limiter.can_insert()
 
     def drain(self) -> int:
         """Move queued batches into the learner, one at a time, while it may take them;
         returns the transitions taken.
 
         It stops at ``total_steps``, while SAC owes more than ``learner.max_backlog``
-        updates (the rate limiter: the learner trains before it takes more, and
-        the queue, not the replay ratio, gives way), and when PPO's rollout is full.
+        updates (the rate limiter's ``can_insert``: the learner trains before it takes
+        more, and the queue, not the replay ratio, gives way), and when PPO's rollout is
+        full.
         """
         taken = 0
         version = self.learner.version
         algo = self.learner.algo
         while not self.done:
-            if self.config.algo == "sac" and self.owed_updates() > self.config.learner.max_backlog:
+            if not self._limiter_takes_data():
                 break
             if self.config.algo == "ppo" and algo.ready:
                 break
@@ -561,10 +568,13 @@ class LearnerService:
                 self._lags.append(version - batch.policy_version)
         return taken
 
-    def train_due(self, max_updates: int = 16) -> int:
-        """Train what the schedule allows, at most ``max_updates`` SAC steps; returns updates."""
+    def train_due(self, max_updates: int | None = None) -> int:
+        """Train what the schedule allows, at most ``max_updates`` SAC steps (default
+        ``learner.max_updates_per_pass``); returns updates."""
         algo = self.learner.algo
         before = algo.n_updates
+        if max_updates is None:
+            max_updates = self.config.learner.max_updates_per_pass
         if self.config.algo == "sac":
             due = self.owed_updates()
             if due == 0:
@@ -608,9 +618,9 @@ class LearnerService:
         out["incarnation"] = float(self.incarnation)
         out["env_steps_per_s"] = consumed / elapsed
         out["updates_per_s"] = (self.learner.algo.n_updates - self._start_updates) / elapsed
-        if self.config.algo == "sac":
-            trained_on = max(self.steps - self.config.sac.learning_starts, 0)
-            out["replay_ratio"] = self.learner.algo.n_updates / trained_on if trained_on else 0.0
+        limiter = self.learner.rate_limiter
+        if limiter is not None:
+            out["replay_ratio"] = limiter.achieved()
         lags = self._lags or [0]
         out["lag_min"], out["lag_max"] = float(min(lags)), float(max(lags))
         out["lag_mean"] = float(np.mean(lags))
@@ -681,9 +691,7 @@ class LearnerService:
             self.publish_acks_if_due()  # a long pass must not silence them (ACK_TIMEOUT)
             if done == 0:
                 break
-        self.ingest.taking = not self.done and not (
-            self.config.algo == "sac" and self.owed_updates() > self.config.learner.max_backlog
-        )
+        self.ingest.taking = not self.done and self._limiter_takes_data()
         self.after_step(start, extra)
         took = time.monotonic() - began
         self.loop_max_s = max(self.loop_max_s, took)

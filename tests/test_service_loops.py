@@ -110,6 +110,28 @@ def test_the_rate_limiter_holds_the_replay_ratio_and_stops_taking_data_when_owed
     assert learner.steps == 40 and learner.learner.version == (40 - 8) // 2
 
 
+def test_the_learner_s_rate_limiter_is_sac_s_with_max_backlog_as_its_error_buffer(tmp_path):
+    cfg = config(
+        tmp_path, sac={**config(tmp_path).sac.model_dump(), "replay_ratio": 0.5},
+        learner={"max_backlog": 4, "max_updates_per_pass": 3},
+    )  # fmt: skip
+    _, actor, learner = pair(cfg)
+    limiter = learner.learner.rate_limiter
+    assert limiter is learner.learner.algo.rate_limiter
+    assert (limiter.samples_per_insert, limiter.min_size_to_sample) == (0.5, 8)
+    assert limiter.error_buffer == 4
+    for _ in range(4):
+        actor.step()  # 16 transitions: 4 updates owed, at the error buffer
+    learner.drain()
+    assert learner.owed_updates() == limiter.owed == 4 and limiter.can_insert()
+    # train_due takes at most learner.max_updates_per_pass updates unless told otherwise.
+    assert learner.train_due() == 3 and learner.owed_updates() == 1
+    assert learner.metrics()["replay_ratio"] == limiter.achieved() == 3 / 8
+    ppo_cfg = config(tmp_path / "ppo", "ppo")
+    ppo = LearnerService(ppo_cfg, InProcessTransport(ppo_cfg.run_id, InProcessHub()))
+    assert ppo.learner.rate_limiter is None and ppo.owed_updates() == 0
+
+
 def test_eval_actor_reports_become_eval_records(tmp_path):
     from services.learner_service import build_eval_group
 

@@ -2,6 +2,7 @@
 
 from bpp.algos.buffers import ReplayBuffer, RolloutBuffer, compute_gae
 from bpp.algos.ppo import PPO, PPOConfig, PPOPolicy
+from bpp.algos.rate_limiter import RateLimiter
 from bpp.algos.sac import SAC, EnsembleCritic, SACConfig, SACPolicy
 
 __all__ = [
@@ -10,6 +11,7 @@ __all__ = [
     "EnsembleCritic",
     "PPOConfig",
     "PPOPolicy",
+    "RateLimiter",
     "ReplayBuffer",
     "RolloutBuffer",
     "SACConfig",

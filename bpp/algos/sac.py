@@ -29,7 +29,8 @@ due after ``T`` received transitions. SB3's (``replay_ratio=None``):
 that is every ``P = train_freq * n_envs`` transitions once beyond
 ``learning_starts``. With ``replay_ratio = r`` it is ``floor(r (T -
 learning_starts))``: SB3's schedule on average is ``r = gradient_steps /
-(train_freq * n_envs)``.
+(train_freq * n_envs)``. Either is a :class:`~bpp.algos.rate_limiter.RateLimiter`
+(:func:`sac_rate_limiter`), which :attr:`SAC.rate_limiter` holds with the counts.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Mapping, Sequence
+from fractions import Fraction
 from typing import Any
 
 import torch
@@ -45,6 +47,7 @@ from torch import Tensor, nn
 
 from bpp.algos.buffers import ReplayBuffer
 from bpp.algos.optim import subnormals_flushed
+from bpp.algos.rate_limiter import RateLimiter
 from bpp.distributions.base import ActionDistribution, PolicyHead, score_corrected_mean
 from bpp.networks import MLP, NetworkConfig, make_encoder
 
@@ -115,6 +118,20 @@ class SACConfig(BaseModel):
                 f"is set; got replay_ratio={self.replay_ratio} with {', '.join(changed)}"
             )
         return self
+
+
+def sac_rate_limiter(
+    config: SACConfig, n_envs: int = 1, error_buffer: int | None = None
+) -> RateLimiter:
+    """The schedule of ``config`` as a rate limiter: ``replay_ratio`` samples per insert
+    after ``learning_starts``, or SB3's ``gradient_steps`` every ``train_freq * n_envs``
+    inserts (exactly, as a fraction); ``error_buffer``: the updates the learner may owe
+    and still take data (None: no bound)."""
+    if config.replay_ratio is not None:
+        return RateLimiter(config.replay_ratio, config.learning_starts, error_buffer)
+    period = config.train_freq * n_envs
+    ratio = Fraction(config.gradient_steps, period)
+    return RateLimiter(ratio, config.learning_starts, error_buffer, insert_period=period)
 
 
 def init_ent_coef(ent_coef: str | float) -> tuple[float, bool]:
@@ -204,6 +221,8 @@ class SAC:
             heads' sampling noise use torch's global generator, which the
             caller seeds.
         device: where the networks, optimizer states and replay buffer live.
+        error_buffer: the rate limiter's (:func:`sac_rate_limiter`): gradient steps the
+            learner may owe and still take data; None: no bound.
 
     Usage: :meth:`add` transition batches, then :meth:`train` whenever
     :attr:`updates_due` > 0 (the config's schedule), or at any rate you choose.
@@ -220,10 +239,12 @@ class SAC:
         n_envs: int = 1,
         seed: int = 0,
         device: torch.device | str = "cpu",
+        error_buffer: int | None = None,
     ) -> None:
         cfg = config or SACConfig()
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        self.rate_limiter = sac_rate_limiter(cfg, n_envs, error_buffer)
         self.config = cfg
         self.n_envs = n_envs
         self.device = torch.device(device)
@@ -260,14 +281,29 @@ class SAC:
             torch.optim.Adam([self.log_alpha], lr=lr, fused=True) if learn_alpha else None
         )
 
-        self.num_timesteps = 0  # transitions added
-        self.n_updates = 0  # gradient steps taken
+    @property
+    def num_timesteps(self) -> int:
+        """Transitions added: the rate limiter's inserts."""
+        return self.rate_limiter.inserts
+
+    @num_timesteps.setter
+    def num_timesteps(self, value: int) -> None:
+        self.rate_limiter.inserts = value
+
+    @property
+    def n_updates(self) -> int:
+        """Gradient steps taken: the rate limiter's samples."""
+        return self.rate_limiter.samples
+
+    @n_updates.setter
+    def n_updates(self, value: int) -> None:
+        self.rate_limiter.samples = value
 
     # ---- data ---------------------------------------------------------------
     def add(self, batch: Mapping[str, Any]) -> int:
         """Store a transition batch (see :meth:`ReplayBuffer.add`); returns its size."""
         n = self.replay.add(batch)
-        self.num_timesteps += n
+        self.rate_limiter.insert(n)
         return n
 
     def target_updates(self, transitions: int) -> int:
@@ -277,22 +313,15 @@ class SAC:
         ``floor(r (T - learning_starts))``. Otherwise SB3's: ``gradient_steps``
         at every multiple of ``P = train_freq * n_envs`` transitions beyond
         ``learning_starts``, ``gradient_steps * (T // P - learning_starts // P)``.
-        Non-decreasing in ``transitions``.
+        Non-decreasing in ``transitions``. The rate limiter's :meth:`RateLimiter.target`.
         """
-        cfg = self.config
-        if transitions <= cfg.learning_starts:
-            return 0
-        if cfg.replay_ratio is not None:
-            # Rounded first, so that r = 1/3 gives its update at the 3rd transition.
-            return math.floor(round(cfg.replay_ratio * (transitions - cfg.learning_starts), 9))
-        period = cfg.train_freq * self.n_envs
-        rounds = transitions // period - cfg.learning_starts // period
-        return rounds * cfg.gradient_steps
+        return self.rate_limiter.target(transitions)
 
     @property
     def updates_due(self) -> int:
-        """Gradient steps the schedule calls for by now, minus those taken (never negative)."""
-        return max(0, self.target_updates(self.num_timesteps) - self.n_updates)
+        """Gradient steps the schedule calls for by now, minus those taken (never negative):
+        the rate limiter's :attr:`RateLimiter.owed`."""
+        return self.rate_limiter.owed
 
     # ---- learning -----------------------------------------------------------
     def train(self, gradient_steps: int) -> dict[str, float]:
@@ -416,7 +445,8 @@ class SAC:
         self.actor_opt.load_state_dict(copy.deepcopy(state["actor_opt"]))
         if self.alpha_opt is not None:
             self.alpha_opt.load_state_dict(copy.deepcopy(state["alpha_opt"]))
-        self.num_timesteps = int(state["num_timesteps"])
-        self.n_updates = int(state["n_updates"])
+        self.rate_limiter.load_state_dict(
+            {"inserts": int(state["num_timesteps"]), "samples": int(state["n_updates"])}
+        )
         if "replay" in state:
             self.replay.load_state_dict(state["replay"])
