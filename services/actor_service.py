@@ -80,9 +80,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.actor import Actor, run_episodes, summarize
+from services.actor import Actor
 from services.config import RunConfig
 from services.messages import EpisodeReport, MetricsReport, TransitionBatch, Weights
+from services.rollout import run_episodes, summarize
 from services.transport import Outbox, Transport
 from services.wire import (
     MAX_ACTOR_START,

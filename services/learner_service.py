@@ -123,7 +123,6 @@ import yaml
 from envs import WahbaBatch, make_from_config
 from envs.factory import WAHBA
 from envs.spaces import spaces_from_config
-from services.actor import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
@@ -135,6 +134,7 @@ from services.ingest import Ingest
 from services.learner import NON_FINITE_UPDATE, Learner
 from services.messages import EpisodeReport, MetricsReport
 from services.probe import EvalTrace, Prober
+from services.rollout import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.transport import Transport
 from services.wire import (
     Limits,

@@ -35,9 +35,9 @@ from bpp.rotations import canonicalize
 from envs.factory import WAHBA
 from envs.maniskill.layout import POSE_ACTION_LAYOUT
 from envs.wahba import sample_problems, wahba_streams
-from services.actor import EnvGroup, wahba_points
 from services.config import RunConfig
 from services.messages import PolicyProbe
+from services.rollout import EnvGroup, wahba_points
 
 __all__ = ["PROBE_STREAM", "EvalTrace", "Prober", "rotation_slot"]
 

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from envs import WahbaEnv
-from services.actor import Actor, EnvGroup, Episodes, wahba_points
+from services.actor import Actor
 from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from services.config import validate_config
 from services.learner import Learner
 from services.messages import TensorSpec, TransitionBatch, Weights, from_flat, to_flat
+from services.rollout import EnvGroup, Episodes, wahba_points
 
 NET = {
     "encoder": "pointnet",

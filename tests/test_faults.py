@@ -34,12 +34,13 @@ from service_procs import (
 
 from envs.faults import FaultyEnv, InjectedFaultError
 from envs.wahba import WahbaEnv
-from services.actor import MAX_CONSECUTIVE_ENV_FAILURES, Actor, EnvFailureError
+from services.actor import Actor
 from services.actor_service import ActorService
 from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from services.config import validate_config
 from services.learner_service import LearnerService
 from services.messages import to_flat
+from services.rollout import MAX_CONSECUTIVE_ENV_FAILURES, EnvFailureError
 from services.transport import InProcessHub, InProcessTransport
 
 NET = {

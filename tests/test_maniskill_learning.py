@@ -20,9 +20,9 @@ import pytest
 import torch
 import yaml
 
-from services.actor import evaluate
 from services.config import validate_config
 from services.learner_service import build_eval_group
+from services.rollout import evaluate
 from services.train import train
 
 pytestmark = [

@@ -3,6 +3,8 @@ the rate limiter, the evaluation path and the weights rules, without processes."
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -231,3 +233,13 @@ def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
     actor.wait_for_learner(stop)
     assert time.monotonic() - start < 0.1 and actor.acked == 5
     assert actor.metrics()["paced_s"] >= first_wait  # the waits are counted
+
+
+def test_the_learner_and_the_probe_import_the_rollout_not_the_actor():
+    code = (
+        "import sys, services.learner_service, services.probe; "
+        "assert 'services.rollout' in sys.modules; print('services.actor' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

@@ -15,11 +15,11 @@ import pytest
 import torch
 
 from envs import WahbaBatch
-from services.actor import EnvGroup, evaluate
 from services.checkpoint import load_checkpoint
 from services.cli import main
 from services.config import ConfigError, RunConfig, validate_config
 from services.learner_service import EVAL_ACTOR_INDEX
+from services.rollout import EnvGroup, evaluate
 from services.train import train
 
 NET = {

@@ -28,10 +28,10 @@ from torch import Tensor
 
 from bpp.rotations import geodesic_angle, quat_normalize
 from envs.factory import make_from_config
-from services.actor import sent_obs_shape, wahba_points
 from services.checkpoint import load_checkpoint
 from services.config import RunConfig
 from services.policy import build_head, build_policy
+from services.rollout import sent_obs_shape, wahba_points
 
 __all__ = ["Spread", "angle_deg", "policy_spread"]
 
