@@ -75,6 +75,7 @@ import math
 import secrets
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -511,6 +512,31 @@ class ActorService:
                     self.poll_weights()
             self.publish_metrics(metrics_every)
         self.publish_metrics(0.0)  # the final counts, for whoever keeps the books
+
+    # ---- checkpoints ----------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """What a resumed ``bpp train`` needs to go on as the same actor: the
+        :class:`~services.actor.Actor`'s state (``"actor"``) and, under
+        ``"actor_service"``, the batch sequence number, the stream (``actor_start``) and
+        the warm-up generator's state. The process's generators are the caller's."""
+        return {
+            "actor": self.actor.state_dict(),
+            "actor_service": {
+                "seq": self.seq,
+                "actor_start": self.actor_start,
+                "generator": self.generator.get_state(),
+            },
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output (one without ``actor_start``, from before it
+        was kept, keeps this actor's)."""
+        self.actor.load_state_dict(state["actor"])
+        service = state["actor_service"]
+        self.seq = int(service["seq"])
+        # The same actor goes on: its stream too, so the learner's books see no restart.
+        self.actor_start = int(service.get("actor_start", self.actor_start))
+        self.generator.set_state(service["generator"])
 
     def close(self) -> None:
         if self.outbox is not None:

@@ -136,6 +136,40 @@ class Learner:
         self._tensors = None
         self._weights: Weights | None = None
 
+    # ---- what a learner service asks (it never looks at the algorithm) --------------
+    @property
+    def policy(self) -> torch.nn.Module:
+        """The policy module (on :attr:`device`) whose weights :meth:`weights` holds."""
+        return self.algo.policy
+
+    @property
+    def steps(self) -> int:
+        """Env steps consumed: transitions kept for training (PPO's stale and overflow
+        samples, received but dropped, do not count; :attr:`transitions_received` has all)."""
+        return self.algo.num_timesteps
+
+    @property
+    def n_updates(self) -> int:
+        """Gradient steps taken so far (SAC's updates, PPO's minibatch steps)."""
+        return self.algo.n_updates
+
+    @property
+    def on_policy(self) -> bool:
+        """Whether batches must carry the behaviour policy's ``log_prob`` and ``value``."""
+        return isinstance(self.algo, PPO)
+
+    def accepts_data(self) -> bool:
+        """Whether to take another batch now: SAC while its rate limiter lets it
+        (``can_insert``), PPO until its rollout is full."""
+        if isinstance(self.algo, SAC):
+            return self.algo.rate_limiter.can_insert()
+        return not self.algo.ready
+
+    def owed_updates(self) -> int:
+        """SAC: gradient steps the rate limiter calls for and not taken yet (``owed``);
+        PPO: 0 (it trains on full rollouts)."""
+        return self.algo.updates_due if isinstance(self.algo, SAC) else 0
+
     @property
     def rate_limiter(self) -> RateLimiter | None:
         """SAC's rate limiter (its error buffer is ``learner.max_backlog``); None for PPO,

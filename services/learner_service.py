@@ -308,7 +308,7 @@ class LearnerService:
         self.spec = TransitionSpec(
             obs_shape=tuple(obs_shape),
             action_dim=int(action_space.shape[0]),
-            ppo=config.algo == "ppo",
+            ppo=self.learner.on_policy,
             quaternion_slot=quaternion_slot(config),
         )
         self.limits = Limits.from_config(config.transport)
@@ -345,7 +345,7 @@ class LearnerService:
         self.incarnation = max(self.incarnation, previous + 1)
         write_text_atomic(self.run_dir / INCARNATION_FILE, f"{self.incarnation}\n")
         self._start_steps = self.steps
-        self._start_updates = self.learner.algo.n_updates
+        self._start_updates = self.learner.n_updates
         (self.run_dir / "config.yaml").write_text(
             yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
         )
@@ -522,7 +522,7 @@ class LearnerService:
     def steps(self) -> int:
         """Env steps consumed: transitions kept for training (PPO's stale and overflow
         samples, received but dropped, do not count; ``transitions_received`` has all)."""
-        return self.learner.algo.num_timesteps
+        return self.learner.steps
 
     @property
     def done(self) -> bool:
@@ -533,13 +533,7 @@ class LearnerService:
 
     def owed_updates(self) -> int:
         """SAC: gradient steps the rate limiter asks for and the learner has not taken yet."""
-        limiter = self.learner.rate_limiter
-        return limiter.owed if limiter is not None else 0
-
-    def _limiter_takes_data(self) -> bool:
-        """Whether the rate limiter lets the learner take data (always, with none)."""
-        limiter = self.learner.rate_limiter
-        return limiter is None or limiter.can_insert()
+        return self.learner.owed_updates()
 
     def drain(self) -> int:
         """Move queued batches into the learner, one at a time, while it may take them;
@@ -552,12 +546,7 @@ class LearnerService:
         """
         taken = 0
         version = self.learner.version
-        algo = self.learner.algo
-        while not self.done:
-            if not self._limiter_takes_data():
-                break
-            if self.config.algo == "ppo" and algo.ready:
-                break
+        while not self.done and self.learner.accepts_data():
             batch = self.ingest.pop()
             if batch is None:
                 break
@@ -571,18 +560,11 @@ class LearnerService:
     def train_due(self, max_updates: int | None = None) -> int:
         """Train what the schedule allows, at most ``max_updates`` SAC steps (default
         ``learner.max_updates_per_pass``); returns updates."""
-        algo = self.learner.algo
-        before = algo.n_updates
+        before = self.learner.n_updates
         if max_updates is None:
             max_updates = self.config.learner.max_updates_per_pass
-        if self.config.algo == "sac":
-            due = self.owed_updates()
-            if due == 0:
-                return 0
-            self.learner.train_step(max_updates=min(due, max_updates))
-        else:
-            self.learner.train_step()
-        return algo.n_updates - before
+        self.learner.train_step(max_updates=max_updates)
+        return self.learner.n_updates - before
 
     def publish_weights(self) -> bool:
         """Publish the current weights if ``publish_every`` updates and ``publish_interval_s``
@@ -617,7 +599,7 @@ class LearnerService:
         out["put_recent_max_s"] = self._put_recent_max_s
         out["incarnation"] = float(self.incarnation)
         out["env_steps_per_s"] = consumed / elapsed
-        out["updates_per_s"] = (self.learner.algo.n_updates - self._start_updates) / elapsed
+        out["updates_per_s"] = (self.learner.n_updates - self._start_updates) / elapsed
         limiter = self.learner.rate_limiter
         if limiter is not None:
             out["replay_ratio"] = limiter.achieved()
@@ -630,7 +612,7 @@ class LearnerService:
         """Evaluate the current policy in-process and log an ``eval`` record."""
         if self._eval_group is None:
             self._eval_group = build_eval_group(self.config)
-        policy, version = self.learner.algo.policy, self.learner.version
+        policy, version = self.learner.policy, self.learner.version
         trace = EvalTrace()
         result = evaluate(policy, self._eval_group, self.config.eval_episodes, on_step=trace)
         self._log_eval(result, version, "learner")
@@ -648,7 +630,7 @@ class LearnerService:
         if self._prober.obs is None and (trace is None or trace.first_obs is None):
             return False
         probe = self._prober.probe(
-            self.learner.algo.policy, self.steps, self.learner.version, self.incarnation, trace
+            self.learner.policy, self.steps, self.learner.version, self.incarnation, trace
         )
         self._timed(self.transport.put, "probe", "learner", encode_probe(probe, self.config.run_id))
         return True
@@ -691,7 +673,7 @@ class LearnerService:
             self.publish_acks_if_due()  # a long pass must not silence them (ACK_TIMEOUT)
             if done == 0:
                 break
-        self.ingest.taking = not self.done and self._limiter_takes_data()
+        self.ingest.taking = not self.done and self.learner.accepts_data()
         self.after_step(start, extra)
         took = time.monotonic() - began
         self.loop_max_s = max(self.loop_max_s, took)
@@ -723,7 +705,7 @@ class LearnerService:
 
     def log_train(self) -> None:
         """Append a ``train`` record of :meth:`metrics` to ``metrics.jsonl``."""
-        self._logged = (self.steps, self.learner.algo.n_updates)
+        self._logged = (self.steps, self.learner.n_updates)
         metrics = self.metrics()
         self.log({"kind": "train", "step": self.steps, **metrics, "wall_s": self.elapsed()})
         self.publish_metrics(metrics)
@@ -781,7 +763,7 @@ class LearnerService:
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Final train record and evaluation (unless current), checkpoint and weights."""
         self._log_remote_evals()
-        if self._logged != (self.steps, self.learner.algo.n_updates):
+        if self._logged != (self.steps, self.learner.n_updates):
             self.log_train()
         # The final evaluation is of the final policy: the last one may have come at
         # total_steps but before the updates the learner still owed then.

@@ -62,23 +62,11 @@ __all__ = ["dashboard_outputs", "train"]
 
 
 def _actor_state(service: ActorService) -> dict[str, Any]:
-    return {
-        "actor": service.actor.state_dict(),
-        "actor_service": {
-            "seq": service.seq,
-            "actor_start": service.actor_start,
-            "generator": service.generator.get_state(),
-        },
-        "rng": capture_rng_states(),
-    }
+    return {**service.state_dict(), "rng": capture_rng_states()}
 
 
 def _restore_actor(service: ActorService, state: dict[str, Any]) -> None:
-    service.actor.load_state_dict(state["actor"])
-    service.seq = int(state["actor_service"]["seq"])
-    # The same actor goes on: its stream too, so the learner's books see no restart.
-    service.actor_start = int(state["actor_service"].get("actor_start", service.actor_start))
-    service.generator.set_state(state["actor_service"]["generator"])
+    service.load_state_dict(state)
     restore_rng_states(state["rng"])
 
 

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from services.actor_service import ActorService
 from services.config import validate_config
@@ -125,7 +126,7 @@ def test_the_learner_s_rate_limiter_is_sac_s_with_max_backlog_as_its_error_buffe
     for _ in range(4):
         actor.step()  # 16 transitions: 4 updates owed, at the error buffer
     learner.drain()
-    assert learner.owed_updates() == limiter.owed == 4 and limiter.can_insert()
+    assert learner.owed_updates() == limiter.owed == 4 and learner.learner.accepts_data()
     # train_due takes at most learner.max_updates_per_pass updates unless told otherwise.
     assert learner.train_due() == 3 and learner.owed_updates() == 1
     assert learner.metrics()["replay_ratio"] == limiter.achieved() == 3 / 8
@@ -243,3 +244,25 @@ def test_the_learner_and_the_probe_import_the_rollout_not_the_actor():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_an_actor_service_s_state_resumes_the_same_actor_and_stream(tmp_path):
+    cfg = config(tmp_path)
+    _, actor, _ = pair(cfg)
+    for _ in range(3):
+        actor.step()
+    state = actor.state_dict()
+    assert state["actor_service"]["seq"] == 3
+    other = ActorService(cfg, InProcessTransport(cfg.run_id, InProcessHub()), 0,
+                         threaded_outbox=False, actor_start=actor.actor_start + 1)  # fmt: skip
+    other.load_state_dict(state)
+    assert (other.seq, other.actor_start) == (actor.seq, actor.actor_start)
+    assert torch.equal(other.generator.get_state(), actor.generator.get_state())
+    assert other.actor.state_dict() == actor.actor.state_dict()
+    # A state from before actor_start was kept leaves the actor's own.
+    old = {**state, "actor_service": {k: v for k, v in state["actor_service"].items()
+                                      if k != "actor_start"}}  # fmt: skip
+    third = ActorService(cfg, InProcessTransport(cfg.run_id, InProcessHub()), 0,
+                         threaded_outbox=False, actor_start=5)  # fmt: skip
+    third.load_state_dict(old)
+    assert (third.seq, third.actor_start) == (3, 5)
