@@ -23,7 +23,7 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from services.config import ConfigError, RunConfig, describe_env_overrides, load_config
 
@@ -200,7 +200,7 @@ def _add_learner(commands: argparse._SubParsersAction) -> None:
     )
 
 
-def _exit_now(status: int) -> None:
+def _exit_now(status: int) -> NoReturn:
     """End a service process at once: its sessions are closed by now, and the
     interpreter's teardown of torch's modules takes seconds on a busy machine, too long
     for a service told to stop."""

@@ -331,7 +331,7 @@ class Ingest:
             for actor in sorted(self.alive):
                 sender = self.senders.get(actor)
                 done = sender.done if sender is not None else None
-                if done is None:
+                if sender is None or done is None:
                     ack = Ack(actor, -1, -1, -1, self.taking)
                 else:
                     taken = sender.taken

@@ -643,7 +643,7 @@ def build_specs(
     endpoint = _client_endpoint(router, secure)
     cli = (python, "-m", "services.cli")
     common = _client_arguments(config_path, overrides, endpoint)
-    router_argv = (*cli, "router", "--listen", endpoint)
+    router_argv: tuple[str, ...] = (*cli, "router", "--listen", endpoint)
     if secure is not None:
         router_argv += ("--zenoh-config", str(secure.router_config))
     router_spec = ChildSpec("router", router_argv)

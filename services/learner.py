@@ -336,8 +336,9 @@ class Learner:
         """The policy's weights at the current version (cached until the next update)."""
         cached = self._weights
         if cached is None or (cached.version, cached.incarnation) != (self.version, incarnation):
-            self._weights = to_flat(self.algo.policy.state_dict(), self.version, incarnation)
-        return self._weights
+            cached = to_flat(self.algo.policy.state_dict(), self.version, incarnation)
+            self._weights = cached
+        return cached
 
     def metrics(self) -> dict[str, float]:
         """Counters, buffer size and the last training round's losses."""

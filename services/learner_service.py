@@ -211,7 +211,7 @@ def read_records(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], str | No
     lines = path.read_text(errors="replace").split("\n")
     while lines and not lines[-1].strip():
         lines.pop()
-    out = []
+    out: list[tuple[str, dict[str, Any]]] = []
     for number, line in enumerate(lines, 1):
         try:
             record = json.loads(line)
@@ -259,8 +259,11 @@ def _with_defaults(saved: Mapping[str, Any]) -> dict[str, Any]:
     """
     saved = dict(saved)
     head = saved.get("head")
-    bingham = isinstance(head, Mapping) and str(head.get("kind", "bpp_rotation")).startswith("bpp_")
-    if bingham and "align_samples" not in head:
+    if (
+        isinstance(head, Mapping)
+        and "align_samples" not in head
+        and str(head.get("kind", "bpp_rotation")).startswith("bpp_")
+    ):
         saved["head"] = {**head, "align_samples": False}
     try:
         return RunConfig.model_validate(saved).model_dump(mode="json")

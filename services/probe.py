@@ -25,10 +25,13 @@ them), so probing never changes what a seeded run trains on.
 
 from __future__ import annotations
 
+from typing import Literal, cast
+
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from bpp.distributions.base import PolicyHead
 from bpp.distributions.gaussian import DiagGaussian, TanhDiagGaussian
 from bpp.distributions.pose import BinghamRotation, PoseDistribution
 from bpp.rotations import canonicalize
@@ -132,7 +135,7 @@ class Prober:
         obs = torch.from_numpy(self.obs).to(device)
         out = policy(obs)
         params = (out[0] if isinstance(out, tuple) else out).detach().cpu()
-        head = policy.head
+        head = cast(PolicyHead, policy.head)
         family, dispersion = _dispersion(head.distribution(params), self.slot)
         mode = _unit(head.distribution(params).mode[:, self.slot])[0]
         # Sampled on the CPU from our own generator, with the global one put back after.
@@ -161,7 +164,7 @@ def _unit(q: Tensor) -> Tensor:
     return canonicalize(q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)).float()
 
 
-def _dispersion(dist: object, slot: slice) -> tuple[str, np.ndarray]:
+def _dispersion(dist: object, slot: slice) -> tuple[Literal["bingham", "gaussian"], np.ndarray]:
     """``(family, dispersion)`` of the rotation part of ``dist`` (batch of one)."""
     rotation = dist.rotation if isinstance(dist, PoseDistribution) else dist
     if isinstance(rotation, BinghamRotation):

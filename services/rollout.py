@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -127,7 +127,7 @@ class EnvGroup:
         rebuild: Callable[[], Any] | None = None,
     ) -> None:
         self.batched = isinstance(_unwrapped(envs), WahbaBatch)
-        self.envs: list[Any] = [envs] if self.batched else list(envs)  # type: ignore[list-item]
+        self.envs: list[Any] = [envs] if self.batched else list(cast(Sequence[gym.Env], envs))
         if not self.envs:
             raise ValueError("an EnvGroup needs at least one environment")
         first = self.envs[0]

@@ -119,7 +119,7 @@ class RateLimiter:
         """Restore :meth:`state_dict`'s counts; ValueError for a missing or negative one."""
         counts = {}
         for key in ("inserts", "samples"):
-            value = state.get(key)
+            value: Any = state.get(key)
             try:
                 count = -1 if isinstance(value, bool) else operator.index(value)
             except TypeError:
