@@ -6,8 +6,9 @@ The learner owns the algorithm state (:class:`bpp.algos.SAC` or
 **Schedules.** SAC: every transition counts towards SB3's schedule
 (``learning_starts``, ``train_freq``, ``gradient_steps``), and
 :meth:`Learner.train_step` takes all the gradient steps that are due
-(:attr:`bpp.algos.SAC.updates_due`). PPO: a rollout is ``n_steps`` steps of
-each of ``n_envs`` envs; :meth:`Learner.train_step` trains once it is full.
+(:attr:`bpp.algos.SAC.updates_due`, the ``owed`` of :attr:`Learner.rate_limiter`).
+PPO: a rollout is ``n_steps`` steps of each of ``n_envs`` envs;
+:meth:`Learner.train_step` trains once it is full.
 
 **Stale PPO data.** PPO is on-policy: a batch more than ``ppo.max_policy_lag``
 versions behind the learner (by default, any batch not of its current
@@ -48,7 +49,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from bpp.algos import PPO, SAC
+from bpp.algos import PPO, SAC, RateLimiter
 from services.config import ConfigError, RunConfig
 from services.messages import TransitionBatch, Weights, to_flat
 from services.policy import build_head, ppo_state_independent
@@ -111,7 +112,7 @@ class Learner:
         if config.algo == "sac":
             self.algo = SAC(
                 self.obs_shape, head, config.sac, n_envs=n_envs, seed=config.seed,
-                device=self.device,
+                device=self.device, error_buffer=config.learner.max_backlog,
             )  # fmt: skip
         else:
             self.algo = PPO(
@@ -134,6 +135,46 @@ class Learner:
         self._tensors: tuple[int, list[torch.Tensor], list[tuple[str, torch.Tensor]]] | None
         self._tensors = None
         self._weights: Weights | None = None
+
+    # ---- what a learner service asks (it never looks at the algorithm) --------------
+    @property
+    def policy(self) -> torch.nn.Module:
+        """The policy module (on :attr:`device`) whose weights :meth:`weights` holds."""
+        return self.algo.policy
+
+    @property
+    def steps(self) -> int:
+        """Env steps consumed: transitions kept for training (PPO's stale and overflow
+        samples, received but dropped, do not count; :attr:`transitions_received` has all)."""
+        return self.algo.num_timesteps
+
+    @property
+    def n_updates(self) -> int:
+        """Gradient steps taken so far (SAC's updates, PPO's minibatch steps)."""
+        return self.algo.n_updates
+
+    @property
+    def on_policy(self) -> bool:
+        """Whether batches must carry the behaviour policy's ``log_prob`` and ``value``."""
+        return isinstance(self.algo, PPO)
+
+    def accepts_data(self) -> bool:
+        """Whether to take another batch now: SAC while its rate limiter lets it
+        (``can_insert``), PPO until its rollout is full."""
+        if isinstance(self.algo, SAC):
+            return self.algo.rate_limiter.can_insert()
+        return not self.algo.ready
+
+    def owed_updates(self) -> int:
+        """SAC: gradient steps the rate limiter calls for and not taken yet (``owed``);
+        PPO: 0 (it trains on full rollouts)."""
+        return self.algo.updates_due if isinstance(self.algo, SAC) else 0
+
+    @property
+    def rate_limiter(self) -> RateLimiter | None:
+        """SAC's rate limiter (its error buffer is ``learner.max_backlog``); None for PPO,
+        which trains on full rollouts instead."""
+        return self.algo.rate_limiter if isinstance(self.algo, SAC) else None
 
     @property
     def version(self) -> int:
@@ -295,8 +336,9 @@ class Learner:
         """The policy's weights at the current version (cached until the next update)."""
         cached = self._weights
         if cached is None or (cached.version, cached.incarnation) != (self.version, incarnation):
-            self._weights = to_flat(self.algo.policy.state_dict(), self.version, incarnation)
-        return self._weights
+            cached = to_flat(self.algo.policy.state_dict(), self.version, incarnation)
+            self._weights = cached
+        return cached
 
     def metrics(self) -> dict[str, float]:
         """Counters, buffer size and the last training round's losses."""

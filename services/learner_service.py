@@ -62,11 +62,12 @@ an actor that names the weights it has, only if they are newer.
 actor then acts with weights that depend on the update count alone, never on
 the wall clock, and a run is deterministic.
 
-**SAC's rate limiter** (as Reverb's): the gradient steps due are
-:attr:`bpp.algos.SAC.updates_due`, the schedule of ``sac.replay_ratio`` or
-``train_freq``/``gradient_steps`` applied to the transitions received from
-all actors. The learner waits for data when it is ahead, and takes no more
-data while it owes more than ``learner.max_backlog`` steps: then the batches
+**SAC's rate limiter** (:class:`bpp.algos.RateLimiter`, Reverb's
+``SampleToInsertRatio``): the gradient steps due are its ``owed``, the
+schedule of ``sac.replay_ratio`` or ``train_freq``/``gradient_steps`` applied
+to the transitions received from all actors. The learner waits for data when
+it is ahead, and takes no more data while it owes more than
+``learner.max_backlog`` steps (its error buffer): then the batches
 that arrive are dropped undecoded (``dropped/queue``), so the replay ratio
 holds and the data the learner could not use is counted. A pass takes at
 most ``learner.max_updates_per_pass`` updates. The ratio
@@ -122,7 +123,6 @@ import yaml
 from envs import WahbaBatch, make_from_config
 from envs.factory import WAHBA
 from envs.spaces import spaces_from_config
-from services.actor import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
@@ -134,6 +134,7 @@ from services.ingest import Ingest
 from services.learner import NON_FINITE_UPDATE, Learner
 from services.messages import EpisodeReport, MetricsReport
 from services.probe import EvalTrace, Prober
+from services.rollout import EnvGroup, Episodes, evaluate, sent_obs_shape, summarize
 from services.transport import Transport
 from services.wire import (
     Limits,
@@ -210,7 +211,7 @@ def read_records(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], str | No
     lines = path.read_text(errors="replace").split("\n")
     while lines and not lines[-1].strip():
         lines.pop()
-    out = []
+    out: list[tuple[str, dict[str, Any]]] = []
     for number, line in enumerate(lines, 1):
         try:
             record = json.loads(line)
@@ -307,7 +308,7 @@ class LearnerService:
         self.spec = TransitionSpec(
             obs_shape=tuple(obs_shape),
             action_dim=int(action_space.shape[0]),
-            ppo=config.algo == "ppo",
+            ppo=self.learner.on_policy,
             quaternion_slot=quaternion_slot(config),
         )
         self.limits = Limits.from_config(config.transport)
@@ -344,7 +345,7 @@ class LearnerService:
         self.incarnation = max(self.incarnation, previous + 1)
         write_text_atomic(self.run_dir / INCARNATION_FILE, f"{self.incarnation}\n")
         self._start_steps = self.steps
-        self._start_updates = self.learner.algo.n_updates
+        self._start_updates = self.learner.n_updates
         (self.run_dir / "config.yaml").write_text(
             yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
         )
@@ -521,7 +522,7 @@ class LearnerService:
     def steps(self) -> int:
         """Env steps consumed: transitions kept for training (PPO's stale and overflow
         samples, received but dropped, do not count; ``transitions_received`` has all)."""
-        return self.learner.algo.num_timesteps
+        return self.learner.steps
 
     @property
     def done(self) -> bool:
@@ -531,26 +532,21 @@ class LearnerService:
         return self.wall_s + time.monotonic() - self._start
 
     def owed_updates(self) -> int:
-        """SAC: gradient steps the schedule asks for and the learner has not taken yet."""
-        algo = self.learner.algo
-        return max(algo.updates_due, 0) if self.config.algo == "sac" else 0
+        """SAC: gradient steps the rate limiter asks for and the learner has not taken yet."""
+        return self.learner.owed_updates()
 
     def drain(self) -> int:
         """Move queued batches into the learner, one at a time, while it may take them;
         returns the transitions taken.
 
         It stops at ``total_steps``, while SAC owes more than ``learner.max_backlog``
-        updates (the rate limiter: the learner trains before it takes more, and
-        the queue, not the replay ratio, gives way), and when PPO's rollout is full.
+        updates (the rate limiter's ``can_insert``: the learner trains before it takes
+        more, and the queue, not the replay ratio, gives way), and when PPO's rollout is
+        full.
         """
         taken = 0
         version = self.learner.version
-        algo = self.learner.algo
-        while not self.done:
-            if self.config.algo == "sac" and self.owed_updates() > self.config.learner.max_backlog:
-                break
-            if self.config.algo == "ppo" and algo.ready:
-                break
+        while not self.done and self.learner.accepts_data():
             batch = self.ingest.pop()
             if batch is None:
                 break
@@ -561,18 +557,14 @@ class LearnerService:
                 self._lags.append(version - batch.policy_version)
         return taken
 
-    def train_due(self, max_updates: int = 16) -> int:
-        """Train what the schedule allows, at most ``max_updates`` SAC steps; returns updates."""
-        algo = self.learner.algo
-        before = algo.n_updates
-        if self.config.algo == "sac":
-            due = self.owed_updates()
-            if due == 0:
-                return 0
-            self.learner.train_step(max_updates=min(due, max_updates))
-        else:
-            self.learner.train_step()
-        return algo.n_updates - before
+    def train_due(self, max_updates: int | None = None) -> int:
+        """Train what the schedule allows, at most ``max_updates`` SAC steps (default
+        ``learner.max_updates_per_pass``); returns updates."""
+        before = self.learner.n_updates
+        if max_updates is None:
+            max_updates = self.config.learner.max_updates_per_pass
+        self.learner.train_step(max_updates=max_updates)
+        return self.learner.n_updates - before
 
     def publish_weights(self) -> bool:
         """Publish the current weights if ``publish_every`` updates and ``publish_interval_s``
@@ -607,10 +599,10 @@ class LearnerService:
         out["put_recent_max_s"] = self._put_recent_max_s
         out["incarnation"] = float(self.incarnation)
         out["env_steps_per_s"] = consumed / elapsed
-        out["updates_per_s"] = (self.learner.algo.n_updates - self._start_updates) / elapsed
-        if self.config.algo == "sac":
-            trained_on = max(self.steps - self.config.sac.learning_starts, 0)
-            out["replay_ratio"] = self.learner.algo.n_updates / trained_on if trained_on else 0.0
+        out["updates_per_s"] = (self.learner.n_updates - self._start_updates) / elapsed
+        limiter = self.learner.rate_limiter
+        if limiter is not None:
+            out["replay_ratio"] = limiter.achieved()
         lags = self._lags or [0]
         out["lag_min"], out["lag_max"] = float(min(lags)), float(max(lags))
         out["lag_mean"] = float(np.mean(lags))
@@ -620,7 +612,7 @@ class LearnerService:
         """Evaluate the current policy in-process and log an ``eval`` record."""
         if self._eval_group is None:
             self._eval_group = build_eval_group(self.config)
-        policy, version = self.learner.algo.policy, self.learner.version
+        policy, version = self.learner.policy, self.learner.version
         trace = EvalTrace()
         result = evaluate(policy, self._eval_group, self.config.eval_episodes, on_step=trace)
         self._log_eval(result, version, "learner")
@@ -638,7 +630,7 @@ class LearnerService:
         if self._prober.obs is None and (trace is None or trace.first_obs is None):
             return False
         probe = self._prober.probe(
-            self.learner.algo.policy, self.steps, self.learner.version, self.incarnation, trace
+            self.learner.policy, self.steps, self.learner.version, self.incarnation, trace
         )
         self._timed(self.transport.put, "probe", "learner", encode_probe(probe, self.config.run_id))
         return True
@@ -681,9 +673,7 @@ class LearnerService:
             self.publish_acks_if_due()  # a long pass must not silence them (ACK_TIMEOUT)
             if done == 0:
                 break
-        self.ingest.taking = not self.done and not (
-            self.config.algo == "sac" and self.owed_updates() > self.config.learner.max_backlog
-        )
+        self.ingest.taking = not self.done and self.learner.accepts_data()
         self.after_step(start, extra)
         took = time.monotonic() - began
         self.loop_max_s = max(self.loop_max_s, took)
@@ -715,7 +705,7 @@ class LearnerService:
 
     def log_train(self) -> None:
         """Append a ``train`` record of :meth:`metrics` to ``metrics.jsonl``."""
-        self._logged = (self.steps, self.learner.algo.n_updates)
+        self._logged = (self.steps, self.learner.n_updates)
         metrics = self.metrics()
         self.log({"kind": "train", "step": self.steps, **metrics, "wall_s": self.elapsed()})
         self.publish_metrics(metrics)
@@ -773,7 +763,7 @@ class LearnerService:
     def finish(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Final train record and evaluation (unless current), checkpoint and weights."""
         self._log_remote_evals()
-        if self._logged != (self.steps, self.learner.algo.n_updates):
+        if self._logged != (self.steps, self.learner.n_updates):
             self.log_train()
         # The final evaluation is of the final policy: the last one may have come at
         # total_steps but before the updates the learner still owed then.

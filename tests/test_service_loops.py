@@ -3,9 +3,12 @@ the rate limiter, the evaluation path and the weights rules, without processes."
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+import torch
 
 from services.actor_service import ActorService
 from services.config import validate_config
@@ -110,6 +113,28 @@ def test_the_rate_limiter_holds_the_replay_ratio_and_stops_taking_data_when_owed
     assert learner.steps == 40 and learner.learner.version == (40 - 8) // 2
 
 
+def test_the_learner_s_rate_limiter_is_sac_s_with_max_backlog_as_its_error_buffer(tmp_path):
+    cfg = config(
+        tmp_path, sac={**config(tmp_path).sac.model_dump(), "replay_ratio": 0.5},
+        learner={"max_backlog": 4, "max_updates_per_pass": 3},
+    )  # fmt: skip
+    _, actor, learner = pair(cfg)
+    limiter = learner.learner.rate_limiter
+    assert limiter is learner.learner.algo.rate_limiter
+    assert (limiter.samples_per_insert, limiter.min_size_to_sample) == (0.5, 8)
+    assert limiter.error_buffer == 4
+    for _ in range(4):
+        actor.step()  # 16 transitions: 4 updates owed, at the error buffer
+    learner.drain()
+    assert learner.owed_updates() == limiter.owed == 4 and learner.learner.accepts_data()
+    # train_due takes at most learner.max_updates_per_pass updates unless told otherwise.
+    assert learner.train_due() == 3 and learner.owed_updates() == 1
+    assert learner.metrics()["replay_ratio"] == limiter.achieved() == 3 / 8
+    ppo_cfg = config(tmp_path / "ppo", "ppo")
+    ppo = LearnerService(ppo_cfg, InProcessTransport(ppo_cfg.run_id, InProcessHub()))
+    assert ppo.learner.rate_limiter is None and ppo.owed_updates() == 0
+
+
 def test_eval_actor_reports_become_eval_records(tmp_path):
     from services.learner_service import build_eval_group
 
@@ -209,3 +234,35 @@ def test_a_paced_actor_waits_for_a_live_learner_only(tmp_path):
     actor.wait_for_learner(stop)
     assert time.monotonic() - start < 0.1 and actor.acked == 5
     assert actor.metrics()["paced_s"] >= first_wait  # the waits are counted
+
+
+def test_the_learner_and_the_probe_import_the_rollout_not_the_actor():
+    code = (
+        "import sys, services.learner_service, services.probe; "
+        "assert 'services.rollout' in sys.modules; print('services.actor' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
+def test_an_actor_service_s_state_resumes_the_same_actor_and_stream(tmp_path):
+    cfg = config(tmp_path)
+    _, actor, _ = pair(cfg)
+    for _ in range(3):
+        actor.step()
+    state = actor.state_dict()
+    assert state["actor_service"]["seq"] == 3
+    other = ActorService(cfg, InProcessTransport(cfg.run_id, InProcessHub()), 0,
+                         threaded_outbox=False, actor_start=actor.actor_start + 1)  # fmt: skip
+    other.load_state_dict(state)
+    assert (other.seq, other.actor_start) == (actor.seq, actor.actor_start)
+    assert torch.equal(other.generator.get_state(), actor.generator.get_state())
+    assert other.actor.state_dict() == actor.actor.state_dict()
+    # A state from before actor_start was kept leaves the actor's own.
+    old = {**state, "actor_service": {k: v for k, v in state["actor_service"].items()
+                                      if k != "actor_start"}}  # fmt: skip
+    third = ActorService(cfg, InProcessTransport(cfg.run_id, InProcessHub()), 0,
+                         threaded_outbox=False, actor_start=5)  # fmt: skip
+    third.load_state_dict(old)
+    assert (third.seq, third.actor_start) == (3, 5)
