@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 import envs
-from envs.maniskill.oracles import PickCubeHover, oracle_for
+from envs.maniskill.oracles import PickCubeHover, oracle_for, run_episode
 from envs.maniskill.pose_action import PoseActionEnv
 
 Policy = Callable[[PoseActionEnv], np.ndarray]
@@ -47,18 +47,6 @@ def policies(task: str) -> dict[str, Callable[[], Policy]]:
     return out
 
 
-def run_episode(env: PoseActionEnv, policy: Policy, seed: int) -> tuple[float, bool, int]:
-    """(return, success at the end, length) of one episode from ``reset(seed=seed)``."""
-    env.reset(seed=seed)
-    total, steps = 0.0, 0
-    while True:
-        _, reward, terminated, truncated, info = env.step(policy(env))
-        total += reward
-        steps += 1
-        if terminated or truncated:
-            return total, bool(info["success"]), steps
-
-
 def table(episodes: int, first_seed: int, episode_end: str) -> list[dict[str, Any]]:
     rows = []
     for task in ("ReachPose-v1", "PickCube-v1"):
@@ -69,7 +57,7 @@ def table(episodes: int, first_seed: int, episode_end: str) -> list[dict[str, An
                     results = [
                         run_episode(env, make_policy(), first_seed + i) for i in range(episodes)
                     ]
-                    returns = [r for r, _, _ in results]
+                    returns = [r for r, _, _, _ in results]
                     rows.append(
                         {
                             "task": task,
@@ -77,8 +65,10 @@ def table(episodes: int, first_seed: int, episode_end: str) -> list[dict[str, An
                             "policy": name,
                             "return": statistics.fmean(returns),
                             "std": statistics.pstdev(returns),
-                            "success": statistics.fmean(float(s) for _, s, _ in results),
-                            "length": statistics.fmean(n for _, _, n in results),
+                            "success": statistics.fmean(
+                                float(info["success"]) for _, info, _, _ in results
+                            ),
+                            "length": statistics.fmean(n for _, _, _, n in results),
                         }
                     )
             finally:

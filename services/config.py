@@ -31,7 +31,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bpp.algos import PPOConfig, SACConfig
-from bpp.distributions.heads import HEAD_KINDS
+from bpp.distributions.heads import BINGHAM_DEFAULTS, HEAD_KINDS
 from envs import WAHBA, EnvConfig
 
 __all__ = [
@@ -77,17 +77,6 @@ _UNIT_QUATERNION_KINDS = (
     "gpp_tangent_pose",
     "gpp_tangent_pose_tanh",
 )
-#: Bingham options and their defaults: set on any other kind, they are an error.
-_BINGHAM_OPTIONS = {
-    "z_max": 500.0,
-    "normalizer": "exact",
-    "rsample_grad": "unbiased",
-    "mode_first": False,
-    "align_samples": True,
-    "z_bound": "clamp",
-    "frame": "gram_schmidt",
-    "frame_offset": 0.0,
-}
 _BOX_KINDS = ("gaussian", "tanh_gaussian")
 
 
@@ -183,7 +172,7 @@ class HeadConfig(BaseModel):
     @model_validator(mode="after")
     def _options_fit_kind(self) -> HeadConfig:
         if not self.is_bingham:
-            changed = [k for k, v in _BINGHAM_OPTIONS.items() if getattr(self, k) != v]
+            changed = [k for k, v in BINGHAM_DEFAULTS.items() if getattr(self, k) != v]
             if changed:
                 raise ValueError(
                     f"{', '.join(changed)} apply to Bingham kinds only, not {self.kind!r}"

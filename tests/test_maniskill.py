@@ -518,17 +518,6 @@ def test_spaces_from_config_match_the_built_env(task, mode):
         env.close()
 
 
-def _run_episode(env, policy, seed: int) -> tuple[float, dict, bool, int]:
-    env.reset(seed=seed)
-    total, steps = 0.0, 0
-    while True:
-        _, reward, terminated, truncated, info = env.step(policy(env))
-        total += reward
-        steps += 1
-        if terminated or truncated:
-            return total, info, terminated, steps
-
-
 @sim
 @pytest.mark.parametrize(
     ("task", "mode"),
@@ -540,13 +529,13 @@ def _run_episode(env, policy, seed: int) -> tuple[float, dict, bool, int]:
     ],
 )
 def test_scripted_oracle_succeeds_through_the_adapter(task: str, mode: str) -> None:
-    from envs.maniskill.oracles import oracle_for
+    from envs.maniskill.oracles import oracle_for, run_episode
 
     env = envs.make(task, action_mode=mode, seed=0)
     oracle = oracle_for(task)
     try:
         for seed in (100, 101, 102):
-            total, info, terminated, steps = _run_episode(env, oracle, seed)
+            total, info, terminated, steps = run_episode(env, oracle, seed)
             assert info["success"] and terminated, (seed, info)
             assert -float(steps) <= total <= 0.0
             if mode == "next_best_pose":
@@ -561,13 +550,13 @@ def test_pick_cube_success_pays_more_than_hovering_over_the_goal(mode: str) -> N
     """Under PickCube-v1's own dense reward, which is positive while the episode ends on
     success, hovering 4 cm above the goal out-earned placing the cube (110 against 43):
     the return-maximising policy avoided success. The defaults must reward success."""
-    from envs.maniskill.oracles import PickCubeHover, PickCubeOracle
+    from envs.maniskill.oracles import PickCubeHover, PickCubeOracle, run_episode
 
     env = envs.make("PickCube-v1", action_mode=mode, seed=0)
     try:
         for seed in (200, 201):
-            success, _, succeeded, _ = _run_episode(env, PickCubeOracle(), seed)
-            hover, info, ended, _ = _run_episode(env, PickCubeHover(0.04), seed)
+            success, _, succeeded, _ = run_episode(env, PickCubeOracle(), seed)
+            hover, info, ended, _ = run_episode(env, PickCubeHover(0.04), seed)
             assert succeeded and not ended and not info["success"]
             assert success > hover + 1.0, (seed, success, hover)
     finally:

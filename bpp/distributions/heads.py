@@ -46,10 +46,10 @@ from bpp.distributions.pose import (
 )
 from bpp.distributions.tangent import TangentGaussianRotationHead
 
-__all__ = ["HEAD_KINDS", "make_head"]
+__all__ = ["BINGHAM_DEFAULTS", "HEAD_KINDS", "make_head"]
 
 #: The Bingham options' defaults (the paper's parameterisation).
-_BINGHAM_DEFAULTS = {
+BINGHAM_DEFAULTS = {
     "z_max": 500.0,
     "normalizer": "exact",
     "rsample_grad": "unbiased",
@@ -150,8 +150,8 @@ def make_head(
         "frame": frame,
         "frame_offset": frame_offset,
     }
-    if kind not in _BINGHAM_KINDS and bingham_options != _BINGHAM_DEFAULTS:
-        changed = [k for k, v in bingham_options.items() if v != _BINGHAM_DEFAULTS[k]]
+    if kind not in _BINGHAM_KINDS and bingham_options != BINGHAM_DEFAULTS:
+        changed = [k for k, v in bingham_options.items() if v != BINGHAM_DEFAULTS[k]]
         raise ValueError(
             f"{', '.join(changed)} only apply to Bingham kinds, not {kind!r} (Bingham "
             f"options: {', '.join(bingham_options)})"

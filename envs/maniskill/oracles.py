@@ -24,6 +24,7 @@ cube's yaw folded into ``[-45, 45)`` degrees (the cube is square).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -31,7 +32,7 @@ import numpy as np
 from envs.maniskill.layout import POSE_ACTION_LAYOUT
 from envs.maniskill.pose_action import PoseActionEnv
 
-__all__ = ["PickCubeHover", "PickCubeOracle", "ReachPoseOracle", "oracle_for"]
+__all__ = ["PickCubeHover", "PickCubeOracle", "ReachPoseOracle", "oracle_for", "run_episode"]
 
 _L = POSE_ACTION_LAYOUT
 _OPEN, _CLOSED = 1.0, -1.0
@@ -157,3 +158,18 @@ def oracle_for(task: str) -> ReachPoseOracle | PickCubeOracle:
     if task == "PickCube-v1":
         return PickCubeOracle()
     raise ValueError(f"no scripted policy for {task!r}; there are ReachPose-v1 and PickCube-v1")
+
+
+def run_episode(
+    env: PoseActionEnv, policy: Callable[[PoseActionEnv], np.ndarray], seed: int
+) -> tuple[float, dict[str, Any], bool, int]:
+    """One episode of ``policy`` from ``env.reset(seed=seed)``: (return, the last step's
+    info, whether it terminated, its length)."""
+    env.reset(seed=seed)
+    total, steps = 0.0, 0
+    while True:
+        _, reward, terminated, truncated, info = env.step(policy(env))
+        total += reward
+        steps += 1
+        if terminated or truncated:
+            return total, info, terminated, steps
