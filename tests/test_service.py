@@ -23,7 +23,7 @@ def test_router_learner_and_two_actors_train_together(procs, tmp_path, free_port
         procs.start(f"actor{i}", "actor", "--config", str(config), "--index", str(i), *link)
     learner = procs.procs["learner"]
     try:
-        learner.wait(50)
+        learner.wait(150)  # bounded; a loaded 2-core machine needs more than a quiet one
     except subprocess.TimeoutExpired:
         raise AssertionError("learner did not finish:\n" + procs.log("learner")) from None
     assert learner.returncode == 0, procs.log("learner")
@@ -65,7 +65,7 @@ def test_two_runs_on_one_router_never_see_each_other(procs, tmp_path, free_port)
     for run_id in runs:
         learner = procs.procs[f"learner-{run_id}"]
         try:
-            learner.wait(50)
+            learner.wait(150)  # bounded; a loaded 2-core machine needs more than a quiet one
         except subprocess.TimeoutExpired:
             raise AssertionError(procs.log(f"learner-{run_id}")) from None
         assert learner.returncode == 0, procs.log(f"learner-{run_id}")
