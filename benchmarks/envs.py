@@ -51,6 +51,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import envs  # noqa: E402
+from benchmarks.timing import cpu_us_per_call  # noqa: E402
 from envs.maniskill.config import ManiSkillConfig  # noqa: E402
 
 TASK = "PickCube-v1"
@@ -226,15 +227,6 @@ def bench_actor(n_steps: int, repeats: int) -> None:
             )
 
 
-def _us_per_call(fn: Any, n: int) -> float:
-    for _ in range(20):
-        fn()
-    start = time.process_time()
-    for _ in range(n):
-        fn()
-    return (time.process_time() - start) / n * 1e6
-
-
 @torch.no_grad()
 def bench_policy_call(n: int) -> None:
     """What an actor's policy call costs, and where a Bingham head's goes."""
@@ -253,8 +245,8 @@ def bench_policy_call(n: int) -> None:
         policy = SACPolicy(obs_space.shape, head, NetworkConfig())
         for batch in (1, 4):
             obs = torch.randn(batch, *obs_space.shape)
-            act = _us_per_call(functools.partial(policy.act, obs), n)
-            network = _us_per_call(functools.partial(policy, obs), n)
+            act = cpu_us_per_call(functools.partial(policy.act, obs), n)
+            network = cpu_us_per_call(functools.partial(policy, obs), n)
             print(
                 f"Policy call {kind}, batch {batch}: act {act:.0f} us, "
                 f"network alone {network:.0f} us"
@@ -262,11 +254,11 @@ def bench_policy_call(n: int) -> None:
     v = torch.randn(1, 19)
     vectors = v[:, 3:].reshape(1, 4, 4)
     dist = Bingham.from_vector(v, validate_args=False)
+    from_vector = cpu_us_per_call(lambda: Bingham.from_vector(v, validate_args=False), n)
     print(
-        "Bingham parts, batch 1: from_vector "
-        f"{_us_per_call(lambda: Bingham.from_vector(v, validate_args=False), n):.0f} us (of which "
-        f"gram_schmidt {_us_per_call(lambda: gram_schmidt(vectors), n):.0f} us), sample "
-        f"{_us_per_call(dist.sample, n):.0f} us"
+        f"Bingham parts, batch 1: from_vector {from_vector:.0f} us (of which "
+        f"gram_schmidt {cpu_us_per_call(lambda: gram_schmidt(vectors), n):.0f} us), sample "
+        f"{cpu_us_per_call(dist.sample, n):.0f} us"
     )
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -30,16 +29,8 @@ import sapien  # noqa: E402
 import torch  # noqa: E402
 
 import envs  # noqa: E402
+from benchmarks.timing import cpu_us_per_call  # noqa: E402
 from envs.maniskill.reach_pose import GRIPPER_DOWN, sample_cone_quaternion  # noqa: E402
-
-
-def _per_call_us(fn, n: int = 2000) -> float:
-    for _ in range(20):
-        fn()
-    start = time.process_time()
-    for _ in range(n):
-        fn()
-    return (time.process_time() - start) / n * 1e6
 
 
 def main() -> None:
@@ -51,8 +42,8 @@ def main() -> None:
     env = envs.make("ReachPose-v1", action_mode="next_best_pose", seed=0)
     env.reset(seed=0)
     task = env.env.unwrapped
-    batched = _per_call_us(lambda: task.agent.robot.pose.inv() * task.agent.tcp.pose)
-    links = _per_call_us(task._tcp_pose_at_base)
+    batched = cpu_us_per_call(lambda: task.agent.robot.pose.inv() * task.agent.tcp.pose)
+    links = cpu_us_per_call(task._tcp_pose_at_base)
     print(
         f"TCP pose in the base frame: SAPIEN links {links:.1f} us, ManiSkill batched Pose "
         f"{batched:.1f} us per read ({batched / links:.0f}x)"

@@ -29,3 +29,13 @@ def best_block_times(
                 fn()
             best[name] = min(best[name], (time.perf_counter() - start) / calls_per_block)
     return best
+
+
+def cpu_us_per_call(fn: Callable[[], object], n: int = 2000, warmup: int = 20) -> float:
+    """Process CPU microseconds per call of ``fn`` over ``n`` calls, after ``warmup``."""
+    for _ in range(warmup):
+        fn()
+    start = time.process_time()
+    for _ in range(n):
+        fn()
+    return (time.process_time() - start) / n * 1e6

@@ -31,7 +31,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bpp.algos import PPOConfig, SACConfig
-from bpp.distributions.heads import BINGHAM_DEFAULTS, HEAD_KINDS
+from bpp.distributions.heads import BINGHAM_DEFAULTS, HEAD_KINDS, POSE_KINDS
 from envs import WAHBA, EnvConfig
 
 __all__ = [
@@ -59,14 +59,6 @@ HeadKind = Literal[HEAD_KINDS]  # type: ignore[valid-type]
 #: quaternion, a pose head on the ManiSkill tasks' 8-D pose; the box kinds
 #: (``gaussian``, ``tanh_gaussian``) fit any bounded Box action.
 _ROTATION_KINDS = ("bpp_rotation", "gpp_rotation", "gpp_rotation_tanh", "gpp_tangent")
-_POSE_KINDS = (
-    "bpp_pose",
-    "bpp_pose_tanh",
-    "gpp_pose",
-    "gpp_pose_tanh",
-    "gpp_tangent_pose",
-    "gpp_tangent_pose_tanh",
-)
 #: Kinds whose rotation action is a unit quaternion (a Bingham's, or the tangent head's
 #: exponential map, w >= 0); the GPP kinds act with a raw 4-vector instead.
 _UNIT_QUATERNION_KINDS = (
@@ -177,7 +169,7 @@ class HeadConfig(BaseModel):
                 raise ValueError(
                     f"{', '.join(changed)} apply to Bingham kinds only, not {self.kind!r}"
                 )
-        if self.kind not in _POSE_KINDS and not self.gripper:
+        if self.kind not in POSE_KINDS and not self.gripper:
             raise ValueError(f"gripper=false applies to pose kinds only, not {self.kind!r}")
         return self
 
@@ -196,7 +188,7 @@ class HeadConfig(BaseModel):
         """Where the action holds the rotation's quaternion; None for the box kinds."""
         if self.kind in _ROTATION_KINDS:
             return slice(0, 4)
-        return slice(3, 7) if self.kind in _POSE_KINDS else None
+        return slice(3, 7) if self.kind in POSE_KINDS else None
 
 
 class TransportConfig(BaseModel):
@@ -458,7 +450,7 @@ class RunConfig(BaseModel):
         if self.env.name == WAHBA:
             allowed = (*_ROTATION_KINDS, *_BOX_KINDS)
         else:
-            allowed = (*_POSE_KINDS, *_BOX_KINDS)
+            allowed = (*POSE_KINDS, *_BOX_KINDS)
         if kind not in allowed:
             raise ValueError(
                 f"head.kind {kind!r} does not fit env {self.env.name!r}; allowed: "

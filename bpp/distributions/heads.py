@@ -46,7 +46,7 @@ from bpp.distributions.pose import (
 )
 from bpp.distributions.tangent import TangentGaussianRotationHead
 
-__all__ = ["BINGHAM_DEFAULTS", "HEAD_KINDS", "make_head"]
+__all__ = ["BINGHAM_DEFAULTS", "HEAD_KINDS", "POSE_KINDS", "make_head"]
 
 #: The Bingham options' defaults (the paper's parameterisation).
 BINGHAM_DEFAULTS = {
@@ -77,7 +77,7 @@ HEAD_KINDS = (
 )
 
 _BINGHAM_KINDS = ("bpp_rotation", "bpp_pose", "bpp_pose_tanh")
-_POSE_KINDS = (
+POSE_KINDS = (
     "bpp_pose",
     "bpp_pose_tanh",
     "gpp_pose",
@@ -131,11 +131,11 @@ def make_head(
             f"head kind {kind!r} takes no action bounds; rotation heads define their own "
             "and pose kinds take translation_low and translation_high"
         )
-    if kind not in _POSE_KINDS and not gripper:
+    if kind not in POSE_KINDS and not gripper:
         raise ValueError(f"gripper=False only applies to pose kinds, not {kind!r}")
     if (translation_low is None) != (translation_high is None):
         raise ValueError("give both translation_low and translation_high, or neither")
-    if kind not in _POSE_KINDS and translation_low is not None:
+    if kind not in POSE_KINDS and translation_low is not None:
         raise ValueError(f"translation bounds only apply to pose kinds, not {kind!r}")
     box: dict[str, Sequence[float] | Tensor | float] = {}
     if translation_low is not None and translation_high is not None:
