@@ -438,8 +438,11 @@ class DashboardService:
         run = self.transport.run_id
         self.dashboard.log_metrics(decode_metrics(payload, run, self.limits, source=source))
         # Say when a source's curves start (bounded: ids from pod churn never end).
-        if source not in self._sources and len(self._sources) < _SOURCES_LOGGED:
-            self._sources.add(source)
+        with self._count_lock:  # callbacks may run on several Zenoh threads
+            new = source not in self._sources and len(self._sources) < _SOURCES_LOGGED
+            if new:
+                self._sources.add(source)
+        if new:
             _log.info("dashboard: recording the metrics of %s", source)
 
     def _on_episodes(self, source: str, payload: bytes) -> None:
