@@ -31,43 +31,21 @@ from service_procs import (
     wait_for,
     write_config,
 )
+from tiny_config import tiny_config
 
 from envs.faults import FaultyEnv, InjectedFaultError
 from envs.wahba import WahbaEnv
 from services.actor import Actor
 from services.actor_service import ActorService
 from services.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from services.config import validate_config
 from services.learner_service import LearnerService
 from services.messages import to_flat
 from services.rollout import MAX_CONSECUTIVE_ENV_FAILURES, EnvFailureError
 from services.transport import InProcessHub, InProcessTransport
 
-NET = {
-    "encoder": "pointnet",
-    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
-    "hidden": [8],
-}
-
 
 def small_config(tmp_path: Path, **top):
-    return validate_config(
-        {
-            "run_id": "faults",
-            "seed": 3,
-            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
-            "algo": "sac",
-            "head": {"kind": "bpp_rotation"},
-            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 8, "net": NET},
-            "eval_every": 0,
-            "eval_episodes": 4,
-            "log_every": 8,
-            "output_dir": str(tmp_path),
-            "progress": False,
-            "actor": {"steps_per_batch": 2},
-            **top,
-        }
-    )
+    return tiny_config(tmp_path, "faults", 3, log_every=8, **top)
 
 
 # ---- in process: the mechanisms -------------------------------------------------------------

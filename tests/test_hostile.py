@@ -26,42 +26,18 @@ import numpy as np
 import pytest
 import torch
 from service_procs import MetricsWatch, rss_mb, wait_for, write_config
+from tiny_config import NET, tiny_config
 
 from services.actor_service import ActorService
 from services.checkpoint import latest_checkpoint, load_checkpoint
-from services.config import validate_config
 from services.learner_service import LearnerService
 from services.messages import EpisodeReport, to_flat
 from services.transport import InProcessHub, InProcessTransport
 from services.wire import decode_weights, encode_episodes, encode_transitions
 
-NET = {
-    "encoder": "pointnet",
-    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
-    "hidden": [8],
-}
-
 
 def config(tmp_path: Path, algo: str = "sac", **top):
-    head = "bpp_rotation" if algo == "sac" else "gpp_rotation"
-    return validate_config(
-        {
-            "run_id": "hostile",
-            "seed": 2,
-            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
-            "algo": algo,
-            "head": {"kind": head},
-            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 8, "net": NET},
-            "ppo": {"n_steps": 4, "batch_size": 8, "n_epochs": 1, "net": NET},
-            "eval_every": 0,
-            "eval_episodes": 4,
-            "log_every": 8,
-            "output_dir": str(tmp_path),
-            "progress": False,
-            "actor": {"steps_per_batch": 2},
-            **top,
-        }
-    )
+    return tiny_config(tmp_path, "hostile", 2, algo, log_every=8, **top)
 
 
 def learner_of(cfg, hub: InProcessHub, actor: ActorService, **kw) -> LearnerService:

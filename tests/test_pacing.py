@@ -4,35 +4,22 @@ must not hold a paced actor, and a learner that takes no data is waited for."""
 import threading
 import time
 
+from tiny_config import NET, tiny_config
+
 from services.actor_service import ActorService
-from services.config import validate_config
 from services.learner_service import LearnerService
 from services.transport import InProcessHub, InProcessTransport
 
-NET = {
-    "encoder": "pointnet",
-    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
-    "hidden": [8],
-}
-
 
 def paced(tmp_path):
-    return validate_config(
-        {
-            "run_id": "paced",
-            "seed": 5,
-            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
-            "algo": "sac",
-            "head": {"kind": "bpp_rotation"},
-            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 4, "net": NET},
-            "eval_every": 0,
-            "eval_episodes": 4,
-            "output_dir": str(tmp_path),
-            "progress": False,
-            # 4 transitions a batch, one update per transition; at most 4 owed.
-            "actor": {"steps_per_batch": 2, "max_unconsumed": 1},
-            "learner": {"max_backlog": 4, "max_updates_per_pass": 1, "publish_hz": None},
-        }
+    return tiny_config(
+        tmp_path,
+        "paced",
+        5,
+        sac={"buffer_size": 500, "batch_size": 8, "learning_starts": 4, "net": NET},
+        # 4 transitions a batch, one update per transition; at most 4 owed.
+        actor={"steps_per_batch": 2, "max_unconsumed": 1},
+        learner={"max_backlog": 4, "max_updates_per_pass": 1, "publish_hz": None},
     )
 
 

@@ -7,40 +7,18 @@ import time
 
 import pytest
 import torch
+from tiny_config import tiny_config
 
 from services.actor_service import ActorService
-from services.config import validate_config
 from services.learner_service import LearnerService
 from services.train import train
 from services.transport import InProcessHub, InProcessTransport
 from services.wire import decode_weights
 
-NET = {
-    "encoder": "pointnet",
-    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
-    "hidden": [8],
-}
-
 
 def config(tmp_path, publish_hz, run_id="rate", learner=None, **top):
-    return validate_config(
-        {
-            "run_id": run_id,
-            "seed": 4,
-            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
-            "algo": "sac",
-            "head": {"kind": "bpp_rotation"},
-            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 8, "net": NET},
-            "eval_every": 0,
-            "eval_episodes": 4,
-            "log_every": 1000,
-            "output_dir": str(tmp_path),
-            "progress": False,
-            "actor": {"steps_per_batch": 2},
-            "learner": {"publish_hz": publish_hz, **(learner or {})},
-            **top,
-        }
-    )
+    learner = {"publish_hz": publish_hz, **(learner or {})}
+    return tiny_config(tmp_path, run_id, 4, log_every=1000, learner=learner, **top)
 
 
 #: Fields of a metrics record that measure time, not the run.

@@ -9,41 +9,17 @@ import sys
 import numpy as np
 import pytest
 import torch
+from tiny_config import tiny_config
 
 from services.actor_service import ActorService
-from services.config import validate_config
 from services.learner_service import LearnerService
 from services.messages import TransitionBatch
 from services.transport import InProcessHub, InProcessTransport
 from services.wire import encode_transitions, encode_weights
 
-NET = {
-    "encoder": "pointnet",
-    "pointnet": {"conv_widths": [8], "head_widths": [8], "features_dim": 8},
-    "hidden": [8],
-}
-
 
 def config(tmp_path, algo="sac", **top):
-    head = "bpp_rotation" if algo == "sac" else "gpp_rotation"
-    return validate_config(
-        {
-            "run_id": "loop",
-            "seed": 2,
-            "env": {"num_envs": 2, "wahba": {"n_matches": 4}},
-            "algo": algo,
-            "head": {"kind": head},
-            "sac": {"buffer_size": 500, "batch_size": 8, "learning_starts": 8, "net": NET},
-            "ppo": {"n_steps": 4, "batch_size": 8, "n_epochs": 1, "net": NET},
-            "eval_every": 0,
-            "eval_episodes": 6,
-            "log_every": 8,
-            "output_dir": str(tmp_path),
-            "progress": False,
-            "actor": {"steps_per_batch": 2},
-            **top,
-        }
-    )
+    return tiny_config(tmp_path, "loop", 2, algo, eval_episodes=6, log_every=8, **top)
 
 
 def pair(cfg, **learner_kw):
