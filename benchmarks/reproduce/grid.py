@@ -43,12 +43,22 @@ POLICY_LABELS = {
 }
 #: Each policy's config (``configs/<task>_<algo>_<name>.yaml``) and the head settings it pins,
 #: set last so that no ``--set`` can change which policy a run directory holds.
-#: ``bpp_exact_old`` is BPP-exact with the Bingham parameterisation the paper (and this
-#: repository before issue 23) had: the clamp on z and Gram-Schmidt of the raw outputs.
+#: ``bpp_exact`` is BPP-exact with the Bingham parameterisation issue 23 proposes (the
+#: restoring bound on z, Gram-Schmidt of the outputs plus the identity); ``bpp_exact_old``
+#: with the one the paper (and this repository before issue 23) had: the clamp on z and
+#: Gram-Schmidt of the raw outputs.
 POLICY_CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "gpp": ("gpp", ()),
     "gpp_tangent": ("tangent", ()),
-    "bpp_exact": ("bpp", ("head.normalizer=exact",)),
+    "bpp_exact": (
+        "bpp",
+        (
+            "head.normalizer=exact",
+            "head.z_bound=restoring",
+            "head.frame=gram_schmidt",
+            "head.frame_offset=1.0",
+        ),
+    ),
     "bpp_exact_old": (
         "bpp",
         (
