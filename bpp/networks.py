@@ -171,7 +171,9 @@ class NetworkConfig(BaseModel):
     activation: Activation = Field("relu", description="Activation of the MLP after the encoder.")
 
 
-def make_encoder(config: NetworkConfig, obs_shape: Sequence[int]) -> nn.Module:
+def make_encoder(
+    config: NetworkConfig, obs_shape: Sequence[int]
+) -> FlattenEncoder | PointNetEncoder:
     """The encoder named by ``config``; it has a ``features_dim`` attribute."""
     if config.encoder == "flatten":
         return FlattenEncoder(obs_shape)

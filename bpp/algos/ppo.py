@@ -131,6 +131,8 @@ class PPOPolicy(nn.Module):
         log_std_init: initial value of the state-independent parameters.
     """
 
+    order: Tensor
+
     def __init__(
         self,
         obs_shape: Sequence[int],

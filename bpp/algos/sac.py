@@ -201,8 +201,9 @@ class EnsembleCritic(nn.Module):
     ) -> None:
         super().__init__()
         self.n_critics = n_critics
-        self.encoders = nn.ModuleList(make_encoder(net, obs_shape) for _ in range(n_critics))
-        features = self.encoders[0].features_dim
+        encoders = [make_encoder(net, obs_shape) for _ in range(n_critics)]
+        self.encoders = nn.ModuleList(encoders)
+        features = encoders[0].features_dim
         self.q_networks = nn.ModuleList(
             MLP(features + action_dim, 1, net.hidden, net.activation) for _ in range(n_critics)
         )

@@ -43,6 +43,8 @@ Z_BOUNDS = ("clamp", "restoring")
 FRAMES = ("gram_schmidt", "polar")
 #: Weight ``w`` of the restoring bound's penalty ``w * excess^2`` (per row, batch mean).
 RESTORING_WEIGHT = 1.0
+#: A sample or batch shape, as ``torch.distributions.Distribution`` takes it.
+Shape = torch.Size | list[int] | tuple[int, ...]
 
 
 class _UnitQuaternion(constraints.Constraint):
@@ -378,16 +380,16 @@ class Bingham(Distribution):
         """``log N(z)``, shape ``batch_shape``."""
         if self._log_normalizer is None:
             if isinstance(self.normalizer, ExactNormalizer):
-                self._exact_moments()
-            else:
-                self._log_normalizer = self.normalizer.log_normalizer(self.z)
+                return self._exact_moments()[0]
+            self._log_normalizer = self.normalizer.log_normalizer(self.z)
         return self._log_normalizer
 
-    def _exact_moments(self) -> None:
+    def _exact_moments(self) -> tuple[Tensor, Tensor]:
+        """Computes, caches and returns ``(log N, second moments)``, exactly."""
         # One exact evaluation gives both; keep the moments for the entropy.
-        self._log_normalizer, self._second_moments = log_normalizer_and_moments(
-            self.z, bound=self._z_bound
-        )
+        log_n, moments = log_normalizer_and_moments(self.z, bound=self._z_bound)
+        self._log_normalizer, self._second_moments = log_n, moments
+        return log_n, moments
 
     def _exact_log_normalizer(self) -> Tensor:
         """The exact ``log N``, whatever the normaliser (the sampler's distribution's)."""
@@ -400,13 +402,12 @@ class Bingham(Distribution):
         """``E[(m_i . x)^2]``, ``i = 1..3``, shape ``batch_shape + (3,)``; equals ``d log N/dz``."""
         if self._second_moments is None:
             if isinstance(self.normalizer, ExactNormalizer):
-                self._exact_moments()
-            else:
-                z = self.z if self.z.requires_grad else self.z.detach().requires_grad_(True)
-                with torch.enable_grad():
-                    log_n = self.normalizer.log_normalizer(z)
-                    (grad,) = torch.autograd.grad(log_n.sum(), z, create_graph=True)
-                self._second_moments = grad
+                return self._exact_moments()[1]
+            z = self.z if self.z.requires_grad else self.z.detach().requires_grad_(True)
+            with torch.enable_grad():
+                log_n = self.normalizer.log_normalizer(z)
+                (grad,) = torch.autograd.grad(log_n.sum(), z, create_graph=True)
+            self._second_moments = grad
         return self._second_moments
 
     @property
@@ -453,13 +454,11 @@ class Bingham(Distribution):
             z = self.z.detach()
             return kent.acceptance_rate(z, ExactNormalizer().log_normalizer(z), self.envelope_b)
 
-    def rsample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
+    def rsample(self, sample_shape: Shape = ()) -> Tensor:
         """Samples ``sample_shape + batch_shape + (4,)`` with the pathwise gradient (class doc)."""
         return self._rsample(sample_shape, score=False)[0]
 
-    def rsample_with_score(
-        self, sample_shape: torch.Size | tuple[int, ...] = ()
-    ) -> tuple[Tensor, Tensor]:
+    def rsample_with_score(self, sample_shape: Shape = ()) -> tuple[Tensor, Tensor]:
         """Samples as :meth:`rsample` and their score, ``sample_shape + batch_shape``.
 
         The score is ``s - s.detach()`` with ``s = log(q(w) / r(w))`` of each
@@ -473,22 +472,18 @@ class Bingham(Distribution):
         x, _, score = self._rsample(sample_shape, score=True)
         return x, score
 
-    def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
+    def sample(self, sample_shape: Shape = ()) -> Tensor:
         """Samples without gradient, ``sample_shape + batch_shape + (4,)``."""
         with torch.no_grad():
             return self._rsample(sample_shape, score=False)[0]
 
-    def sample_with_proposal_counts(
-        self, sample_shape: torch.Size | tuple[int, ...] = ()
-    ) -> tuple[Tensor, Tensor]:
+    def sample_with_proposal_counts(self, sample_shape: Shape = ()) -> tuple[Tensor, Tensor]:
         """Samples (no gradient) and how many Kent proposals each one took (``>= 1``)."""
         with torch.no_grad():
             x, proposals, _ = self._rsample(sample_shape, score=False)
             return x, proposals
 
-    def _rsample(
-        self, sample_shape: torch.Size | tuple[int, ...], score: bool
-    ) -> tuple[Tensor, Tensor, Tensor]:
+    def _rsample(self, sample_shape: Shape, score: bool) -> tuple[Tensor, Tensor, Tensor]:
         """``(x, proposal counts, score)``; the score is zeros unless asked for and needed."""
         shape = self._extended_shape(sample_shape)
         z = self.z.expand(*shape[:-1], 3).reshape(-1, 3)
@@ -506,7 +501,7 @@ class Bingham(Distribution):
         out = log_ratio - log_ratio.detach() if log_ratio is not None else z.new_zeros(z.shape[0])
         return x.reshape(shape), proposals.reshape(shape[:-1]), out.reshape(shape[:-1])
 
-    def expand(self, batch_shape: torch.Size | tuple[int, ...], _instance=None) -> Bingham:
+    def expand(self, batch_shape: Shape, _instance=None) -> Bingham:
         batch_shape = torch.Size(batch_shape)
         new = Bingham(
             self.M.expand(*batch_shape, 4, 4),

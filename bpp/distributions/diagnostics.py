@@ -68,9 +68,10 @@ def _kl(
         if before.gripper is not None and after.gripper is not None:
             parts.append((before.gripper, after.gripper))
         kls = [_kl(p, q) for p, q in parts]
-        if any(kl is None for kl, _ in kls):
+        exact = [kl for kl, _ in kls if kl is not None]
+        if len(exact) < len(kls):
             return None, None
-        return torch.stack([kl for kl, _ in kls]).sum(0), kls[0][1]
+        return torch.stack(exact).sum(0), kls[0][1]
     if isinstance(before, BinghamRotation) and isinstance(after, BinghamRotation):
         p, q = before.bingham, after.bingham
         return bingham_kl(p, q), bingham_kl(p, q, frame_only=True)
@@ -78,8 +79,8 @@ def _kl(
         if isinstance(before, kind) and isinstance(after, kind):
             return _gaussian_kl(before.mean, before.std, after.mean, after.std), None
     if isinstance(before, TanhDiagGaussian) and isinstance(after, TanhDiagGaussian):
-        p, q = before.base, after.base
-        return _gaussian_kl(p.mean, p.std, q.mean, q.std), None
+        base_p, base_q = before.base, after.base
+        return _gaussian_kl(base_p.mean, base_p.std, base_q.mean, base_q.std), None
     return None, None
 
 

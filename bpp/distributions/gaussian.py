@@ -98,7 +98,9 @@ def _hermite_rule(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Ten
 
 
 def _bounds(
-    action_dim: int, low: Sequence[float] | Tensor | None, high: Sequence[float] | Tensor | None
+    action_dim: int,
+    low: Sequence[float] | Tensor | float | None,
+    high: Sequence[float] | Tensor | float | None,
 ) -> tuple[Tensor, Tensor] | None:
     """Validate ``low, high`` and return ``(centre, half_range)`` in float64, or None."""
     if low is None and high is None:
@@ -321,8 +323,8 @@ class DiagGaussianHead(PolicyHead):
     def __init__(
         self,
         action_dim: int,
-        low: Sequence[float] | Tensor | None = None,
-        high: Sequence[float] | Tensor | None = None,
+        low: Sequence[float] | Tensor | float | None = None,
+        high: Sequence[float] | Tensor | float | None = None,
     ) -> None:
         _check_action_dim(action_dim)
         self.action_dim = action_dim

@@ -28,6 +28,7 @@ translation lives in ``[translation_low, translation_high]`` (default
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TypedDict
 
 from torch import Tensor
 
@@ -40,13 +41,15 @@ from bpp.distributions.gaussian import (
 )
 from bpp.distributions.pose import (
     BinghamRotationHead,
+    Bounds,
     BPPPoseHead,
     GPPPoseHead,
     GPPTangentPoseHead,
+    RsampleGrad,
 )
 from bpp.distributions.tangent import TangentGaussianRotationHead
 
-__all__ = ["BINGHAM_DEFAULTS", "HEAD_KINDS", "POSE_KINDS", "make_head"]
+__all__ = ["BINGHAM_DEFAULTS", "HEAD_KINDS", "POSE_KINDS", "HeadOptions", "make_head"]
 
 #: The Bingham options' defaults (the paper's parameterisation).
 BINGHAM_DEFAULTS = {
@@ -88,6 +91,38 @@ POSE_KINDS = (
 _BOX_KINDS = ("gaussian", "tanh_gaussian")
 
 
+class _BinghamOptions(TypedDict):
+    z_max: float
+    normalizer: str
+    rsample_grad: RsampleGrad
+    mode_first: bool
+    align_samples: bool
+    z_bound: str
+    frame: str
+    frame_offset: float
+
+
+class _TranslationBox(TypedDict, total=False):
+    translation_low: Bounds
+    translation_high: Bounds
+
+
+class HeadOptions(_TranslationBox, total=False):
+    """:func:`make_head`'s keyword options but ``action_dim``, for callers that pick some."""
+
+    low: Bounds | None
+    high: Bounds | None
+    gripper: bool
+    z_max: float
+    normalizer: str
+    rsample_grad: RsampleGrad
+    mode_first: bool
+    align_samples: bool
+    z_bound: str
+    frame: str
+    frame_offset: float
+
+
 def make_head(
     kind: str,
     *,
@@ -99,7 +134,7 @@ def make_head(
     translation_high: Sequence[float] | Tensor | float | None = None,
     z_max: float = 500.0,
     normalizer: str = "exact",
-    rsample_grad: str = "unbiased",
+    rsample_grad: RsampleGrad = "unbiased",
     mode_first: bool = False,
     align_samples: bool = True,
     z_bound: str = "clamp",
@@ -137,10 +172,10 @@ def make_head(
         raise ValueError("give both translation_low and translation_high, or neither")
     if kind not in POSE_KINDS and translation_low is not None:
         raise ValueError(f"translation bounds only apply to pose kinds, not {kind!r}")
-    box: dict[str, Sequence[float] | Tensor | float] = {}
+    box: _TranslationBox = {}
     if translation_low is not None and translation_high is not None:
         box = {"translation_low": translation_low, "translation_high": translation_high}
-    bingham_options = {
+    bingham_options: _BinghamOptions = {
         "z_max": z_max,
         "normalizer": normalizer,
         "rsample_grad": rsample_grad,
@@ -170,7 +205,7 @@ def make_head(
         return head
 
     if kind == "bpp_rotation":
-        head = BinghamRotationHead(**bingham_options)  # type: ignore[arg-type]
+        head = BinghamRotationHead(**bingham_options)
     elif kind == "gpp_rotation":
         head = GPPRotationHead()
     elif kind == "gpp_rotation_tanh":
@@ -182,7 +217,7 @@ def make_head(
             squash=kind == "bpp_pose_tanh",
             gripper=gripper,
             **box,
-            **bingham_options,  # type: ignore[arg-type]
+            **bingham_options,
         )
     elif kind in ("gpp_tangent_pose", "gpp_tangent_pose_tanh"):
         head = GPPTangentPoseHead(

@@ -106,6 +106,7 @@ class _SecondMoments(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor) -> tuple[Tensor, None]:
         (z,) = ctx.saved_tensors
         _, _, hess = _quadrature(z, hessian=True)
+        assert hess is not None  # hessian=True always computes it
         return (hess.to(z.dtype) @ grad_out[..., None])[..., 0], None
 
 

@@ -131,6 +131,9 @@ class MLPNormalizer(nn.Module):
     in ``z``'s dtype; they are differentiable in ``z`` (through the nets).
     """
 
+    log_n_mean: Tensor
+    log_n_std: Tensor
+
     def __init__(self, path: str | Path | None = None) -> None:
         super().__init__()
         self.log_n_net = paper_mlp()
