@@ -25,8 +25,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
+from bpp.algos import PPOPolicy
 from envs import WahbaBatch, make_envs, make_from_config
 from services.config import RunConfig
 from services.messages import TransitionBatch, Weights, from_flat
@@ -68,7 +69,7 @@ class Actor:
         # The copy's initial parameters are overwritten by the first weights, so
         # building it must not move the process's global torch generator.
         with torch.random.fork_rng(devices=[]):
-            self.policy: nn.Module = build_policy(config, self.obs_shape, self.head)
+            self.policy = build_policy(config, self.obs_shape, self.head)
         self.policy.requires_grad_(False)
         self.with_info = config.algo == "ppo"
         self.random_steps = int(random_steps)
@@ -124,7 +125,7 @@ class Actor:
                 "past the warm-up"
             )
         x: Tensor = torch.from_numpy(obs)
-        if self.with_info:
+        if isinstance(self.policy, PPOPolicy):  # exactly when self.with_info (algo "ppo")
             action, log_prob, value = self.policy.act_with_info(x)
             return action.numpy(), log_prob.numpy(), value.numpy()
         return self.policy.act(x).numpy(), None, None
@@ -177,7 +178,7 @@ class Actor:
             else:
                 a, lp, v = self._policy_actions(current)
                 used_policy = True
-                if log_prob is not None:
+                if log_prob is not None and value is not None:
                     log_prob[t], value[t] = lp, v
             actions[t] = a
             try:

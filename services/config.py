@@ -447,6 +447,7 @@ class RunConfig(BaseModel):
     @model_validator(mode="after")
     def _head_fits_env(self) -> RunConfig:
         kind = self.head.kind
+        allowed: tuple[str, ...]
         if self.env.name == WAHBA:
             allowed = (*_ROTATION_KINDS, *_BOX_KINDS)
         else:

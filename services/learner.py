@@ -49,7 +49,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from bpp.algos import PPO, SAC, RateLimiter
+from bpp.algos import PPO, SAC, PPOPolicy, RateLimiter, SACPolicy
 from services.config import ConfigError, RunConfig
 from services.messages import TransitionBatch, Weights, to_flat
 from services.policy import build_head, ppo_state_independent
@@ -138,7 +138,7 @@ class Learner:
 
     # ---- what a learner service asks (it never looks at the algorithm) --------------
     @property
-    def policy(self) -> torch.nn.Module:
+    def policy(self) -> SACPolicy | PPOPolicy:
         """The policy module (on :attr:`device`) whose weights :meth:`weights` holds."""
         return self.algo.policy
 

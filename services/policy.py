@@ -11,12 +11,11 @@ from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
-from torch import nn
 
 from bpp.algos import PPOPolicy, SACPolicy
 from bpp.distributions.base import PolicyHead
 from bpp.distributions.gaussian import DiagGaussianHead, TanhGaussianHead
-from bpp.distributions.heads import make_head
+from bpp.distributions.heads import HeadOptions, make_head
 from bpp.distributions.pose import TRANSLATION, BinghamRotationHead, PoseHead
 from bpp.distributions.tangent import TangentGaussianRotationHead
 from services.config import HeadConfig, RunConfig
@@ -47,9 +46,9 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
             low=low.tolist() if bounded else None,
             high=high.tolist() if bounded else None,
         )
-    options: dict[str, object] = {}
+    options: HeadOptions = {}
     if config.is_bingham:
-        options.update(
+        options = HeadOptions(
             z_max=config.z_max,
             normalizer=config.normalizer,
             rsample_grad=config.rsample_grad,
@@ -61,16 +60,14 @@ def build_head(config: HeadConfig, action_space: gym.spaces.Box) -> PolicyHead:
         )
     if "pose" in config.kind:
         options["gripper"] = config.gripper
-        low, high = action_space.low[TRANSLATION], action_space.high[TRANSLATION]
-        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        t_low, t_high = action_space.low[TRANSLATION], action_space.high[TRANSLATION]
+        if not (np.isfinite(t_low).all() and np.isfinite(t_high).all()):
             raise ValueError(
                 f"pose head kind {config.kind!r} needs a bounded translation in the action "
-                f"space, got low={low.tolist()} high={high.tolist()}"
+                f"space, got low={t_low.tolist()} high={t_high.tolist()}"
             )
-        options.update(
-            translation_low=low.astype(np.float64).tolist(),
-            translation_high=high.astype(np.float64).tolist(),
-        )
+        options["translation_low"] = t_low.astype(np.float64).tolist()
+        options["translation_high"] = t_high.astype(np.float64).tolist()
     return make_head(config.kind, action_dim=dim, **options)
 
 
@@ -103,7 +100,9 @@ def ppo_state_independent(head: PolicyHead, bingham_z: bool = False) -> list[int
     raise ValueError(f"no PPO parameter layout known for head {type(head).__name__}")
 
 
-def build_policy(config: RunConfig, obs_shape: Sequence[int], head: PolicyHead) -> nn.Module:
+def build_policy(
+    config: RunConfig, obs_shape: Sequence[int], head: PolicyHead
+) -> SACPolicy | PPOPolicy:
     """The module actors run: :class:`SACPolicy` or :class:`PPOPolicy` for ``config.algo``.
 
     Parameters are initialised from torch's global generator; an actor's copy

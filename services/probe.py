@@ -165,7 +165,9 @@ def _unit(q: Tensor) -> Tensor:
     return canonicalize(q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)).float()
 
 
-def _dispersion(dist: object, slot: slice) -> tuple[Literal["bingham", "gaussian"], np.ndarray]:
+def _dispersion(
+    dist: object, slot: slice
+) -> tuple[Literal["bingham", "gaussian", "tangent"], np.ndarray]:
     """``(family, dispersion)`` of the rotation part of ``dist`` (batch of one)."""
     rotation = dist.rotation if isinstance(dist, PoseDistribution) else dist
     if isinstance(rotation, BinghamRotation):

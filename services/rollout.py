@@ -25,15 +25,17 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import nn
 
 from envs import WahbaBatch
 from envs.wahba import WahbaEnv
+
+if TYPE_CHECKING:  # for annotations; rolling out needs no algorithm module
+    from bpp.algos import PPOPolicy, SACPolicy
 
 __all__ = [
     "MAX_CONSECUTIVE_ENV_FAILURES",
@@ -262,7 +264,10 @@ StepObserver = Callable[["EnvGroup", np.ndarray], None]
 
 @torch.no_grad()
 def run_episodes(
-    policy: nn.Module, group: EnvGroup, n_episodes: int, on_step: StepObserver | None = None
+    policy: SACPolicy | PPOPolicy,
+    group: EnvGroup,
+    n_episodes: int,
+    on_step: StepObserver | None = None,
 ) -> Episodes:
     """At least ``n_episodes`` episodes acting with the mode (``deterministic=True``).
 
@@ -298,7 +303,10 @@ def summarize(episodes: Episodes, n_episodes: int) -> dict[str, float]:
 
 
 def evaluate(
-    policy: nn.Module, group: EnvGroup, n_episodes: int, on_step: StepObserver | None = None
+    policy: SACPolicy | PPOPolicy,
+    group: EnvGroup,
+    n_episodes: int,
+    on_step: StepObserver | None = None,
 ) -> dict[str, float]:
     """:func:`summarize` of :func:`run_episodes`: the mode action's mean return etc."""
     return summarize(run_episodes(policy, group, n_episodes, on_step), n_episodes)

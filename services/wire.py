@@ -132,7 +132,7 @@ _ID = re.compile(ACTOR_ID_PATTERN)
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 _ZEROS = bytes(ALIGNMENT)
 #: The dtypes a frame may hold, by their header names (all little-endian).
-_DTYPES = {
+_DTYPES: dict[str, np.dtype[Any]] = {
     "float32": np.dtype("<f4"),
     "float64": np.dtype("<f8"),
     "int64": np.dtype("<i8"),
@@ -361,7 +361,7 @@ def _encode(kind: Kind, run_id: str, fields: dict[str, Any], arrays: Mapping[str
     _check_id("run id", run_id, _RUN_ID)
     fields = {k: v for k, v in fields.items() if k != "schema_version"}
     entries = []
-    blobs = []
+    blobs: list[bytes | memoryview] = []
     end = 0
     for name, a in arrays.items():
         dtype = _DTYPE_NAMES.get(a.dtype)
@@ -575,9 +575,9 @@ def _arrays(
         raise WireError(Reason.TRUNCATED, f"frame of {n} bytes, its arrays end at {start + end}")
     if start + end < n:
         raise WireError(Reason.TRAILING_BYTES, f"{n - start - end} bytes after the last array")
-    for a, b in gaps:
-        if b > a and view[a:b] != _ZEROS[: b - a]:
-            raise WireError(Reason.BAD_LAYOUT, f"non-zero padding in bytes [{a}, {b})")
+    for lo, hi in gaps:
+        if hi > lo and view[lo:hi] != _ZEROS[: hi - lo]:
+            raise WireError(Reason.BAD_LAYOUT, f"non-zero padding in bytes [{lo}, {hi})")
     out = {}
     for e in header.arrays:
         dtype, shape = expect[e.name]
