@@ -18,7 +18,7 @@ from envs.maniskill.config import resolve_workspace
 from envs.maniskill.layout import POSE_ACTION_DIM, POSE_ACTION_LAYOUT
 from envs.wahba import wahba_action_space, wahba_observation_space
 
-__all__ = ["REACH_RELATIVE_DIM", "STATE_OBS_DIM", "spaces_from_config"]
+__all__ = ["REACH_RELATIVE_DIM", "STATE_OBS_DIM", "action_quaternion_slot", "spaces_from_config"]
 
 #: Size of the ``obs_mode="state"`` observation of each ManiSkill task (mani-skill 3.0.1);
 #: ReachPose-v1's with ``relative_observation`` off (on adds :data:`REACH_RELATIVE_DIM`).
@@ -52,3 +52,14 @@ def spaces_from_config(config: EnvConfig) -> tuple[gym.spaces.Box, gym.spaces.Bo
         low[POSE_ACTION_LAYOUT.translation] = box_low
         high[POSE_ACTION_LAYOUT.translation] = box_high
     return obs, gym.spaces.Box(low, high, dtype=np.float32)
+
+
+def action_quaternion_slot(config: EnvConfig) -> slice:
+    """Where an env of ``config`` reads the rotation's quaternion in an action: the whole
+    4-D action on Wahba, :data:`~envs.maniskill.layout.POSE_ACTION_LAYOUT`'s on the pose tasks.
+
+    A head that writes a quaternion writes it here (``tests/test_config.py`` checks that
+    the two agree for every head kind an env accepts);
+    a box head over the whole action leaves it to the env to read it from here.
+    """
+    return slice(0, 4) if config.name == WAHBA else POSE_ACTION_LAYOUT.quaternion

@@ -31,7 +31,14 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bpp.algos import PPOConfig, SACConfig
-from bpp.distributions.heads import BINGHAM_DEFAULTS, HEAD_KINDS, POSE_KINDS
+from bpp.distributions.heads import (
+    BINGHAM_DEFAULTS,
+    BOX_KINDS,
+    HEAD_KINDS,
+    POSE_KINDS,
+    ROTATION_KINDS,
+    quaternion_slot,
+)
 from envs import WAHBA, EnvConfig
 
 __all__ = [
@@ -55,10 +62,6 @@ ENV_NESTING = "__"
 
 HeadKind = Literal[HEAD_KINDS]  # type: ignore[valid-type]
 
-#: Head kinds per environment family: a rotation head acts on Wahba's
-#: quaternion, a pose head on the ManiSkill tasks' 8-D pose; the box kinds
-#: (``gaussian``, ``tanh_gaussian``) fit any bounded Box action.
-_ROTATION_KINDS = ("bpp_rotation", "gpp_rotation", "gpp_rotation_tanh", "gpp_tangent")
 #: Kinds whose rotation action is a unit quaternion (a Bingham's, or the tangent head's
 #: exponential map, w >= 0); the GPP kinds act with a raw 4-vector instead.
 _UNIT_QUATERNION_KINDS = (
@@ -69,7 +72,6 @@ _UNIT_QUATERNION_KINDS = (
     "gpp_tangent_pose",
     "gpp_tangent_pose_tanh",
 )
-_BOX_KINDS = ("gaussian", "tanh_gaussian")
 
 
 #: Bingham options that arrived after runs were checkpointed, with what a run saved without
@@ -185,10 +187,9 @@ class HeadConfig(BaseModel):
 
     @property
     def rotation_slot(self) -> slice | None:
-        """Where the action holds the rotation's quaternion; None for the box kinds."""
-        if self.kind in _ROTATION_KINDS:
-            return slice(0, 4)
-        return slice(3, 7) if self.kind in POSE_KINDS else None
+        """Where the action holds the rotation's quaternion; None for the box kinds
+        (:func:`bpp.distributions.heads.quaternion_slot`)."""
+        return quaternion_slot(self.kind)
 
 
 class TransportConfig(BaseModel):
@@ -446,12 +447,14 @@ class RunConfig(BaseModel):
 
     @model_validator(mode="after")
     def _head_fits_env(self) -> RunConfig:
+        # A rotation head acts on Wahba's quaternion, a pose head on the ManiSkill tasks'
+        # 8-D pose; the box kinds fit any bounded Box action.
         kind = self.head.kind
         allowed: tuple[str, ...]
         if self.env.name == WAHBA:
-            allowed = (*_ROTATION_KINDS, *_BOX_KINDS)
+            allowed = (*ROTATION_KINDS, *BOX_KINDS)
         else:
-            allowed = (*POSE_KINDS, *_BOX_KINDS)
+            allowed = (*POSE_KINDS, *BOX_KINDS)
         if kind not in allowed:
             raise ValueError(
                 f"head.kind {kind!r} does not fit env {self.env.name!r}; allowed: "

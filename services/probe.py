@@ -38,20 +38,16 @@ from bpp.distributions.tangent import TangentGaussianRotation
 from bpp.rotations import canonicalize
 from envs.factory import WAHBA
 from envs.maniskill.layout import POSE_ACTION_LAYOUT
+from envs.spaces import action_quaternion_slot
 from envs.wahba import sample_problems, wahba_streams
 from services.config import RunConfig
 from services.messages import PolicyProbe
 from services.rollout import EnvGroup, wahba_points
 
-__all__ = ["PROBE_STREAM", "EvalTrace", "Prober", "rotation_slot"]
+__all__ = ["PROBE_STREAM", "EvalTrace", "Prober"]
 
 #: Tag of the probe's random streams in ``SeedSequence([seed, PROBE_STREAM])``.
 PROBE_STREAM = 0x5052_4F42
-
-
-def rotation_slot(config: RunConfig) -> slice:
-    """Where an action's quaternion lives: ``[0:4]`` on Wahba, the pose layout's ``[3:7]``."""
-    return slice(0, 4) if config.env.name == WAHBA else POSE_ACTION_LAYOUT.quaternion
 
 
 def _seed(config: RunConfig, part: int) -> int:
@@ -104,7 +100,7 @@ class Prober:
     def __init__(self, config: RunConfig) -> None:
         self.config = config
         self.n_samples = config.dashboard.probe_samples
-        self.slot = rotation_slot(config)
+        self.slot = action_quaternion_slot(config.env)
         self.generator = torch.Generator().manual_seed(_seed(config, 1))
         self.obs: np.ndarray | None = None
         self.target = np.zeros((0, 4), dtype=np.float32)

@@ -222,3 +222,32 @@ def test_cli_reads_environment_variables_and_says_so(tmp_path, capsys, monkeypat
     applied = "seed=3 (BPP_SEED), total_steps=-5 (BPP_TOTAL_STEPS)"
     assert err[0] == f"bpp: environment overrides: {applied}"
     assert err[1].startswith("bpp: error:") and "total_steps" in err[2]
+
+
+@pytest.mark.parametrize("env_name", ["bpp/Wahba-v0", "ReachPose-v1", "PickCube-v1"])
+def test_every_head_writes_its_quaternion_where_the_env_reads_it(env_name):
+    from bpp.distributions.heads import HEAD_KINDS
+    from envs.spaces import action_quaternion_slot, spaces_from_config
+    from services.policy import build_head
+
+    fitted = 0
+    for kind in HEAD_KINDS:
+        try:
+            config = load_config(None, [f"env.name={env_name}", f"head.kind={kind}"])
+        except ConfigError:
+            continue  # a kind this env refuses
+        fitted += 1
+        env_slot = action_quaternion_slot(config.env)
+        head_slot = config.head.rotation_slot
+        assert head_slot in (None, env_slot), (kind, head_slot, env_slot)
+        if head_slot is None:
+            continue
+        # The head's samples carry a unit (or raw) quaternion exactly there.
+        _, space = spaces_from_config(config.env)
+        head = build_head(config.head, space)
+        params = torch.randn(3, head.n_params)
+        q = head.distribution(params).mode[:, env_slot]
+        assert q.shape == (3, 4)
+        if config.head.unit_quaternion_actions:
+            torch.testing.assert_close(q.norm(dim=-1), torch.ones(3))
+    assert fitted >= 6

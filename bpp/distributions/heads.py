@@ -40,6 +40,7 @@ from bpp.distributions.gaussian import (
     TanhGPPRotationHead,
 )
 from bpp.distributions.pose import (
+    QUATERNION,
     BinghamRotationHead,
     Bounds,
     BPPPoseHead,
@@ -49,7 +50,16 @@ from bpp.distributions.pose import (
 )
 from bpp.distributions.tangent import TangentGaussianRotationHead
 
-__all__ = ["BINGHAM_DEFAULTS", "HEAD_KINDS", "POSE_KINDS", "HeadOptions", "make_head"]
+__all__ = [
+    "BINGHAM_DEFAULTS",
+    "BOX_KINDS",
+    "HEAD_KINDS",
+    "POSE_KINDS",
+    "ROTATION_KINDS",
+    "HeadOptions",
+    "make_head",
+    "quaternion_slot",
+]
 
 #: The Bingham options' defaults (the paper's parameterisation).
 BINGHAM_DEFAULTS = {
@@ -80,6 +90,9 @@ HEAD_KINDS = (
 )
 
 _BINGHAM_KINDS = ("bpp_rotation", "bpp_pose", "bpp_pose_tanh")
+#: Kinds whose whole action is a rotation's quaternion, ``action[0:4]``.
+ROTATION_KINDS = ("bpp_rotation", "gpp_rotation", "gpp_rotation_tanh", "gpp_tangent")
+#: Kinds of an 8-D pose action, the quaternion at :data:`~bpp.distributions.pose.QUATERNION`.
 POSE_KINDS = (
     "bpp_pose",
     "bpp_pose_tanh",
@@ -88,7 +101,23 @@ POSE_KINDS = (
     "gpp_tangent_pose",
     "gpp_tangent_pose_tanh",
 )
-_BOX_KINDS = ("gaussian", "tanh_gaussian")
+#: Kinds of a plain bounded (or unbounded) box action, with no rotation in it.
+BOX_KINDS = ("gaussian", "tanh_gaussian")
+_ROTATION_SLOT = slice(0, 4)
+
+
+def quaternion_slot(kind: str) -> slice | None:
+    """Where the actions of a head of ``kind`` hold the rotation's quaternion (a raw
+    4-vector or a unit quaternion): ``[0:4]`` for the rotation kinds, the pose layout's
+    :data:`~bpp.distributions.pose.QUATERNION` for the pose kinds, None for the box kinds.
+
+    The one answer to that question: configs, actors, the learner and the probe ask it.
+    """
+    if kind not in HEAD_KINDS:
+        raise ValueError(f"unknown head kind {kind!r}; allowed kinds: {', '.join(HEAD_KINDS)}")
+    if kind in ROTATION_KINDS:
+        return _ROTATION_SLOT
+    return QUATERNION if kind in POSE_KINDS else None
 
 
 class _BinghamOptions(TypedDict):
@@ -161,7 +190,7 @@ def make_head(
     """
     if kind not in HEAD_KINDS:
         raise ValueError(f"unknown head kind {kind!r}; allowed kinds: {', '.join(HEAD_KINDS)}")
-    if kind not in _BOX_KINDS and (low is not None or high is not None):
+    if kind not in BOX_KINDS and (low is not None or high is not None):
         raise ValueError(
             f"head kind {kind!r} takes no action bounds; rotation heads define their own "
             "and pose kinds take translation_low and translation_high"
@@ -193,7 +222,7 @@ def make_head(
         )
 
     head: PolicyHead
-    if kind in _BOX_KINDS:
+    if kind in BOX_KINDS:
         if action_dim is None:
             raise ValueError(f"head kind {kind!r} needs action_dim")
         if kind == "gaussian":
