@@ -27,8 +27,8 @@ def waited(actor: ActorService, stop_after_s: float) -> float:
     """Seconds ``wait_for_learner`` waited, ended by a stop after ``stop_after_s``."""
     stop = threading.Event()
     timer = threading.Timer(stop_after_s, stop.set)
+    start = time.monotonic()  # before the timer starts: a wait to the stop is >= stop_after_s
     timer.start()
-    start = time.monotonic()
     actor.wait_for_learner(stop, ack_timeout_s=60.0)
     timer.cancel()
     return time.monotonic() - start
