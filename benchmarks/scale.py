@@ -16,10 +16,15 @@ is to the rest of the system, without envs or a policy:
   ``bpp/<run>/weights/latest`` until an answer comes, and later asks it again
   (naming the weights it has) whenever no weights came for
   ``actor.weights_poll_s``;
-- it decodes every weights frame and acknowledgement it receives with the
-  codec's checks (:func:`services.wire.decode_weights` against the manifest of
-  its first weights, :func:`services.wire.decode_metrics`), counting any that
-  fail;
+- it decodes every acknowledgement, and its first weights and then one
+  broadcast weights frame in ``--check-every`` K, with the codec's checks
+  (:func:`services.wire.decode_weights` against the manifest of its first
+  weights, :func:`services.wire.decode_metrics`), counting any that fail; the
+  other weights frames it orders by their header alone
+  (:func:`services.wire.weights_stamp`). K = 1, the default, is what a real
+  actor does; a decode of Wahba's 84 KB weights costs milliseconds of Python,
+  so at 10 frames/s hundreds of identities on this machine's two cores need
+  K > 1 to leave the router and the learner any CPU (the report says which K);
 - it sends transition batches of the config's shape (``T`` =
   ``actor.steps_per_batch`` or ``ppo.n_steps``, ``E`` = ``env.num_envs``, the
   observation shape and action slot the learner expects), at most ``--rate``
@@ -149,7 +154,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from benchmarks.soak import WARM_KERNELS, broadcast_ms, free_port, rss_mb, stop
 from benchmarks.workloads import Workload
@@ -164,6 +169,7 @@ from services.wire import (
     decode_metrics,
     decode_weights,
     encode_transitions,
+    weights_stamp,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -246,6 +252,7 @@ class WorkerSpec(_Model):
     rate_hz: float
     churn_per_min: float
     away_s: float
+    check_every: int = Field(ge=1)  # decode one broadcast weights frame in this many in full
     out: str  # results: <out>.json and <out>.npy
 
 
@@ -379,7 +386,11 @@ class Identity:
         with self.cond:
             self.counters.weights += 1
             self.counters.weights_bytes += len(payload)
-        self.take_weights(payload, published, received)
+            in_full = self.manifest is None or self.counters.weights % self.spec.check_every == 0
+        if in_full:
+            self.take_weights(payload, published, received)
+        else:
+            self.order_weights(payload, published, received)
 
     def _on_reply(self, payload: bytes) -> None:
         """A ``weights/latest`` answer (identity thread): counted and checked at once."""
@@ -404,6 +415,24 @@ class Identity:
                 self.receipts.append((weights.incarnation, weights.version, published, received))
             if self.newest is None or weights.stamp > self.newest:
                 self.newest = weights.stamp
+            self.weights_at = time.monotonic()
+            self.cond.notify_all()
+
+    def order_weights(self, payload: bytes, published: float, received: float) -> None:
+        """As :meth:`take_weights`, with the frame's stamp read from its header alone
+        (:func:`services.wire.weights_stamp`): a decode costs milliseconds, and hundreds of
+        identities share a core here; the learner's frames are checked in full 1 in
+        ``check_every`` times."""
+        try:
+            stamp = weights_stamp(payload, self.limits)
+        except WireError:
+            with self.cond:
+                self.counters.bad_weights += 1
+            return
+        with self.cond:
+            self.receipts.append((*stamp, published, received))
+            if self.newest is None or stamp > self.newest:
+                self.newest = stamp
             self.weights_at = time.monotonic()
             self.cond.notify_all()
 
@@ -870,6 +899,7 @@ class Trial:
     routers: int
     per_process: int
     seed: int
+    check_every: int = 1
 
 
 def sample(pids: Mapping[str, int]) -> dict[str, Any]:
@@ -933,6 +963,7 @@ def start_workers(
             rate_hz=trial.rate_hz,
             churn_per_min=trial.churn_per_min,
             away_s=trial.away_s,
+            check_every=trial.check_every,
             out=str(out / f"worker{k}"),
         )
         argv = ["-m", "benchmarks.scale", "--worker", spec.model_dump_json()]
@@ -1279,7 +1310,8 @@ def markdown(report: Mapping[str, Any]) -> str:
         "",
         f"Window {head['seconds']:.0f} s after {head['warmup_s']:.0f} s, identities at most "
         f"{head['rate_hz']:g} batches/s each, churn {head['churn_per_min']:g}/min, "
-        f"{head['per_process']} identities a process; weights {head['weights_kib']:.1f} KiB, "
+        f"{head['per_process']} identities a process, each decoding 1 weights frame in "
+        f"{head.get('check_every', 1)} in full; weights {head['weights_kib']:.1f} KiB, "
         f"learner.publish_hz {head['publish_hz']}.",
         "",
         "| N | updates/s | ingest transitions/s | weights p50 ms | p99 ms | toward identities "
@@ -1386,6 +1418,13 @@ def _actors(text: str) -> list[int]:
     return values
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--worker"]:
@@ -1405,6 +1444,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--away-s", type=float, default=1.0, help="how long a leave lasts")
     parser.add_argument("--per-process", type=int, default=64, help="identities a process")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--check-every",
+        type=_positive,
+        default=1,
+        metavar="K",
+        help="decode 1 broadcast weights frame in K in full (the first always); the others "
+        "are ordered by their header alone (default 1: every frame, as a real actor)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="scale.json, .md, .png here")
     parser.add_argument("--runs", type=Path, default=None, help="logs and run dirs (default tmp)")
     args = parser.parse_args(argv)
@@ -1424,6 +1471,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             "rate_hz": args.rate,
             "churn_per_min": args.churn,
             "per_process": args.per_process,
+            "check_every": args.check_every,
             "publish_hz": publish_hz,
             "runs": str(runs),
         },
@@ -1434,7 +1482,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     for n in args.actors:
         trial = Trial(
             config, tuple(args.sets), n, args.seconds, args.warmup, args.rate, args.churn,
-            args.away_s, args.routers, args.per_process, args.seed,
+            args.away_s, args.routers, args.per_process, args.seed, args.check_every,
         )  # fmt: skip
         _progress(f"N = {n} ({runs / f'n{n}'})")
         try:

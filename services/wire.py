@@ -110,6 +110,7 @@ __all__ = [
     "encode_transitions",
     "encode_weights",
     "peek_transitions",
+    "weights_stamp",
 ]
 
 MAGIC = b"BPPW"
@@ -816,6 +817,26 @@ def decode_weights(
     return _build(
         Weights, version=h.version, incarnation=h.incarnation, manifest=specs, data=a["data"]
     )
+
+
+def weights_stamp(data: bytes | memoryview, limits: Limits = Limits()) -> tuple[int, int]:
+    """``(incarnation, version)`` of a weights frame, read from its header alone.
+
+    Only the prefix is checked (size caps, magic, schema version, kind) and the header
+    read as JSON; nothing else :func:`decode_weights` checks is. It is for a receiver that
+    decoded an earlier frame of the same sender in full and needs only to order this one
+    (the scale benchmark's simulated actors, hundreds to a core); ``WireError`` when the
+    two numbers cannot be read.
+    """
+    view, hlen, _ = _open(data, Kind.WEIGHTS, limits)
+    try:
+        header = json.loads(view[_PREFIX.size : _PREFIX.size + hlen].tobytes())
+        stamp = (header["incarnation"], header["version"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise WireError(Reason.BAD_HEADER, f"weights header unreadable: {err}") from None
+    if not all(type(x) is int and x >= 0 for x in stamp):
+        raise WireError(Reason.BAD_VALUE, f"weights stamp must be integers >= 0, got {stamp}")
+    return stamp
 
 
 def decode_episodes(

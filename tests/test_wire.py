@@ -624,3 +624,21 @@ def test_ids_of_64_characters_pass_and_peek_checks_what_decode_checks_first():
     peek_transitions(bad, RUN)
     with pytest.raises(WireError, match="out_of_range"):
         decode_transitions(bad, RUN, SMALL)
+
+
+def test_weights_stamp_reads_the_version_from_the_header_and_checks_the_prefix():
+    from services.wire import weights_stamp
+
+    frame = encode_weights(make_weights(version=41, incarnation=2), RUN)
+    assert weights_stamp(frame) == (2, 41)
+    assert weights_stamp(encode_weights(make_weights(version=42, incarnation=2), RUN)) > (2, 41)
+    with pytest.raises(WireError) as err:  # not a weights frame
+        weights_stamp(encode_metrics(make_metrics(), RUN))
+    assert err.value.reason == Reason.BAD_KIND
+    with pytest.raises(WireError) as err:
+        weights_stamp(frame[:11])
+    assert err.value.reason == Reason.TRUNCATED
+    bad = bytearray(frame)
+    bad[12] = ord("[")  # the header is no longer a JSON object with the two keys
+    with pytest.raises(WireError):
+        weights_stamp(bytes(bad))
