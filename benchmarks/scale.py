@@ -1315,9 +1315,10 @@ def markdown(report: Mapping[str, Any]) -> str:
         f"learner.publish_hz {head['publish_hz']}.",
         "",
         "| N | updates/s | ingest transitions/s | weights p50 ms | p99 ms | toward identities "
-        "MB/s | router sockets MB/s | CPU router | CPU learner | learner RSS MiB (start, end) "
-        "| metrics frame KiB | ack B | dropped | gaps | unbalanced |",
-        "|" + "---|" * 15,
+        "MB/s | router sockets MB/s | CPU router | CPU learner | CPU simulators "
+        "| learner RSS MiB (start, end) | metrics frame KiB | ack B | dropped | gaps "
+        "| unbalanced |",
+        "|" + "---|" * 16,
     ]
     for s in report["summaries"]:
         rss = s["learner_rss_mb"]
@@ -1327,7 +1328,7 @@ def markdown(report: Mapping[str, Any]) -> str:
             f"| {s['n']} | {_f(s['updates_per_s'], 1)} | {_f(s['ingest_per_s'])} "
             f"| {_f(s['weights']['p50_ms'], 1)} | {_f(s['weights']['p99_ms'], 1)} "
             f"| {_f(b['toward_identities'] / 1e6, 2)} | {_f(b['router_sockets'] / 1e6, 2)} "
-            f"| {router_cpu:.0%} | {s['cpu']['learner']:.0%} "
+            f"| {router_cpu:.0%} | {s['cpu']['learner']:.0%} | {s['cpu']['simulator']:.0%} "
             f"| {_f(rss['start'])}, {_f(rss['end'])} "
             f"| {_f(s['frame_bytes']['metrics_max'] / 1024, 1)} "
             f"| {_f(s['frame_bytes']['ack_max'])} | {s['books']['dropped']} "
