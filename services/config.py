@@ -75,8 +75,8 @@ _UNIT_QUATERNION_KINDS = (
 
 
 #: Bingham options that arrived after runs were checkpointed, with what a run saved without
-#: them did (a default may differ from it, as align_samples's, true, does; z_bound, frame and
-#: frame_offset keep the paper's map by default until issue 23's paired-seed grid is run).
+#: them did (a default may differ from it: align_samples is true by default, z_bound
+#: restoring and frame_offset 1 since the paired grid of docs/results/README.md).
 LEGACY_BINGHAM_OPTIONS = {
     "align_samples": False,
     "z_bound": "clamp",
@@ -144,11 +144,11 @@ class HeadConfig(BaseModel):
         "false: either sign, as the sampler draws it.",
     )
     z_bound: Literal["clamp", "restoring"] = Field(
-        "clamp",
+        "restoring",
         description="Bingham kinds only: how |z| <= z_max is kept. 'clamp' (the paper's): "
         "max(z, -z_max), zero gradient beyond the cap, so a policy there gets no entropy "
-        "gradient; 'restoring': the same values, the gradient passed through the cap, and "
-        "outputs beyond it pulled back by a penalty's gradient.",
+        "gradient; 'restoring' (default): the same values, the gradient passed through the "
+        "cap, and outputs beyond it pulled back by a penalty's gradient.",
     )
     frame: Literal["gram_schmidt", "polar"] = Field(
         "gram_schmidt",
@@ -156,11 +156,11 @@ class HeadConfig(BaseModel):
         "'gram_schmidt' (the paper's) or 'polar' (the nearest orthogonal matrix, by SVD).",
     )
     frame_offset: float = Field(
-        0.0,
+        1.0,
         allow_inf_nan=False,
         description="Bingham kinds only: the frame map's input is the 16 outputs plus "
-        "frame_offset * I (1: unit scale from the start; 0: the paper's, at PPO's 0.01 "
-        "output scale each update turns the frame 100 times further).",
+        "frame_offset * I (1, the default: unit scale from the start; 0: the paper's, at "
+        "PPO's 0.01 output scale each update turns the frame 100 times further).",
     )
 
     @model_validator(mode="after")

@@ -101,7 +101,7 @@ def test_tangent_kinds_and_the_new_bingham_options_fit_their_envs_and_kinds():
     with pytest.raises(ConfigError, match=r"head\.kind"):
         load_config(None, ["head.kind=gpp_tangent_pose"])  # a pose head on Wahba
     with pytest.raises(ConfigError, match="z_bound, frame apply to Bingham kinds only"):
-        load_config(None, ["head.kind=gpp_tangent", "head.z_bound=restoring", "head.frame=polar"])
+        load_config(None, ["head.kind=gpp_tangent", "head.z_bound=clamp", "head.frame=polar"])
     with pytest.raises(ConfigError, match="frame_offset"):
         load_config(None, ["head.frame_offset=.inf"])
     with pytest.raises(ConfigError, match="z_bound"):
@@ -139,7 +139,9 @@ def test_mode_first_reaches_the_head():
     head = build_head(config.head, gym.spaces.Box(-1.0, 1.0, (4,)))
     params = torch.randn(3, 19, generator=torch.Generator().manual_seed(0))
     mode = head.distribution(params).mode
-    assert torch.allclose(mode, params[:, 3:7] / params[:, 3:7].norm(dim=-1, keepdim=True))
+    # frame_offset (1 by default) adds I to the four vectors: e1 to the first.
+    first = params[:, 3:7] + torch.tensor([1.0, 0.0, 0.0, 0.0])
+    assert torch.allclose(mode, first / first.norm(dim=-1, keepdim=True))
 
 
 def test_unknown_key_in_a_file_names_it(tmp_path):

@@ -8,7 +8,7 @@ learner's own evaluation episodes. Staying still is what an unreachable
 command used to buy on ManiSkill's ``pd_ee_pose`` (the arm held its joints),
 and it is the return to beat: a learner that never trains does worse than it
 (checked when the test was written: with ``sac.learning_starts`` above the
-budget, the final evaluation scored below staying still).
+budget, the final evaluation scores below staying still).
 """
 
 from __future__ import annotations
@@ -32,10 +32,13 @@ pytestmark = [
 ]
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "reachpose_sac_bpp.yaml"
-#: Actions of training; the first LEARNING_STARTS are uniform at random.
-STEPS = 3000
+#: Actions of training; the first LEARNING_STARTS are uniform at random. At 3,000 actions
+#: the mode had only begun to learn, and whether it beat staying still by the margin
+#: depended on the machine's floating point; by 4,500 it is well clear of it.
+STEPS = 4500
 LEARNING_STARTS = 500
-EVAL_EPISODES = 20
+#: Both policies are scored on the same episodes; 100 keep the comparison's noise small.
+EVAL_EPISODES = 100
 #: ReachPose-v1's observation: the TCP pose (x, y, z, w, qx, qy, qz) is obs[25:32].
 TCP_POSE = slice(25, 32)
 

@@ -114,7 +114,7 @@ def test_bad_input_raises(z: torch.Tensor, message: str) -> None:
 
 def test_bingham_with_mlp_normalizer_differs_only_by_log_n() -> None:
     v = torch.randn(8, 19, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
-    exact = Bingham.from_vector(v)
+    exact = Bingham.from_vector(v, z_bound="restoring", frame_offset=1.0)  # the head's defaults
     learned = make_head("bpp_rotation", normalizer="mlp").distribution(v)
     torch.manual_seed(0)
     q = exact.sample()

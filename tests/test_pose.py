@@ -80,7 +80,8 @@ def test_bpp_pose_joint_log_prob_and_entropy_are_sums_of_parts() -> None:
     a = dist.sample()
     assert a.shape == (6, 8)
     torch.testing.assert_close(a[:, 3:7].norm(dim=-1), torch.ones(6, dtype=torch.float64))
-    bingham = Bingham.from_vector(params[:, :19], z_max=500.0)
+    # The head's defaults, not the paper's map that from_vector defaults to.
+    bingham = Bingham.from_vector(params[:, :19], 500.0, z_bound="restoring", frame_offset=1.0)
     trans, grip = params[:, 19:25], params[:, 25:27]
     expected = (
         bingham.log_prob(a[:, 3:7])

@@ -161,33 +161,28 @@ def test_resume_of_a_bingham_run_from_before_z_bound_and_frame_keeps_its_paramet
     tmp_path,
 ):
     """A checkpoint without ``head.z_bound``, ``head.frame`` and ``head.frame_offset`` clamped z
-    and took Gram-Schmidt of the raw outputs: resuming it with another bound is refused (the
-    message names the head); resuming with the defaults, which are still the paper's map,
-    goes on, as does a new field of SAC whose default keeps the old behaviour
-    (``sac.alpha_learning_rate``)."""
+    and took Gram-Schmidt of the raw outputs: resuming it with another bound or frame, or with
+    today's defaults (the restoring bound and frame offset 1), is refused (the message names
+    the head); resuming with the paper's map goes on, as does a new field of SAC whose default
+    keeps the old behaviour (``sac.alpha_learning_rate``)."""
     torch.set_num_threads(1)
-    train(tiny(tmp_path, "sac", total_steps=32))
+    paper = {"kind": "bpp_rotation", "z_bound": "clamp", "frame_offset": 0.0}
+    train(tiny(tmp_path, "sac", total_steps=32, head=paper))
     (document,) = (tmp_path / "run" / "checkpoints").glob("step_*/state.json")
     saved = json.loads(document.read_text())
     for key in ("z_bound", "frame", "frame_offset"):
         del saved["metadata"]["config"]["head"][key]
     del saved["metadata"]["config"]["sac"]["alpha_learning_rate"]
     document.write_text(json.dumps(saved))
-    restoring = tiny(
-        tmp_path, "sac", total_steps=64, head={"kind": "bpp_rotation", "z_bound": "restoring"}
-    )
+    for head in ({"z_bound": "restoring"}, {"frame": "polar"}, {"frame_offset": 1.0}):
+        changed = tiny(tmp_path, "sac", total_steps=64, head={**paper, **head})
+        with pytest.raises(ConfigError, match="differs from the checkpointed run in head"):
+            train(changed, resume=True)
+    defaults = tiny(tmp_path, "sac", total_steps=64)
+    assert (defaults.head.z_bound, defaults.head.frame_offset) == ("restoring", 1.0)
     with pytest.raises(ConfigError, match="differs from the checkpointed run in head"):
-        train(restoring, resume=True)
-    polar = tiny(tmp_path, "sac", total_steps=64, head={"kind": "bpp_rotation", "frame": "polar"})
-    with pytest.raises(ConfigError, match="differs from the checkpointed run in head"):
-        train(polar, resume=True)
-    new = tiny(tmp_path, "sac", total_steps=64)
-    assert (new.head.z_bound, new.head.frame, new.head.frame_offset) == (
-        "clamp",
-        "gram_schmidt",
-        0.0,
-    )
-    assert train(new, resume=True)["steps"] == 64
+        train(defaults, resume=True)
+    assert train(tiny(tmp_path, "sac", total_steps=64, head=paper), resume=True)["steps"] == 64
 
 
 def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):

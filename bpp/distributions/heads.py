@@ -61,16 +61,17 @@ __all__ = [
     "quaternion_slot",
 ]
 
-#: The Bingham options' defaults (the paper's parameterisation).
+#: The Bingham options' defaults: the paper's, except the cap on z and the frame's offset
+#: (the paired grid of docs/results/README.md; docs/design.md, "The cap on z", "The frame map").
 BINGHAM_DEFAULTS = {
     "z_max": 500.0,
     "normalizer": "exact",
     "rsample_grad": "unbiased",
     "mode_first": False,
     "align_samples": True,
-    "z_bound": "clamp",
+    "z_bound": "restoring",
     "frame": "gram_schmidt",
-    "frame_offset": 0.0,
+    "frame_offset": 1.0,
 }
 
 #: Every kind :func:`make_head` accepts.
@@ -166,9 +167,9 @@ def make_head(
     rsample_grad: RsampleGrad = "unbiased",
     mode_first: bool = False,
     align_samples: bool = True,
-    z_bound: str = "clamp",
+    z_bound: str = "restoring",
     frame: str = "gram_schmidt",
-    frame_offset: float = 0.0,
+    frame_offset: float = 1.0,
 ) -> PolicyHead:
     """Build the policy head called ``kind`` (see the module table).
 

@@ -178,10 +178,11 @@ class BinghamRotationHead(PolicyHead):
             :func:`~bpp.distributions.bingham.vector_to_parameters`.
         align_samples: return samples in the mode's hemisphere (default); see
             :class:`BinghamRotation`.
-        z_bound: ``"clamp"`` (the paper's, zero gradient beyond the cap) or
-            ``"restoring"``; frame: ``"gram_schmidt"`` (the paper's) or
-            ``"polar"``; frame_offset: added to the frame's four vectors as
-            ``offset * I`` (1: unit scale from the start). See
+        z_bound: ``"restoring"`` (default) or ``"clamp"`` (the paper's, zero
+            gradient beyond the cap); frame: ``"gram_schmidt"`` (the paper's,
+            default) or ``"polar"``; frame_offset: added to the frame's four
+            vectors as ``offset * I`` (default 1: unit scale from the start;
+            0: the paper's). See
             :func:`~bpp.distributions.bingham.vector_to_parameters`.
 
     The distributions are built without argument validation (and so without
@@ -201,9 +202,9 @@ class BinghamRotationHead(PolicyHead):
         rsample_grad: RsampleGrad = "unbiased",
         mode_first: bool = False,
         align_samples: bool = True,
-        z_bound: str = "clamp",
+        z_bound: str = "restoring",
         frame: str = "gram_schmidt",
-        frame_offset: float = 0.0,
+        frame_offset: float = 1.0,
     ) -> None:
         if not (isinstance(z_max, int | float) and math.isfinite(z_max) and z_max > 0):
             raise ValueError(f"z_max must be a positive finite number, got {z_max!r}")
@@ -405,9 +406,9 @@ class BPPPoseHead(PoseHead):
         rsample_grad: RsampleGrad = "unbiased",
         mode_first: bool = False,
         align_samples: bool = True,
-        z_bound: str = "clamp",
+        z_bound: str = "restoring",
         frame: str = "gram_schmidt",
-        frame_offset: float = 0.0,
+        frame_offset: float = 1.0,
     ) -> None:
         super().__init__(
             BinghamRotationHead(
