@@ -85,18 +85,29 @@ LEGACY_BINGHAM_OPTIONS = {
 }
 
 
+#: Bingham options' defaults before the paired grid: a non-Bingham head accepts them too,
+#: because every run config saved before then holds them (a config holds every field).
+EARLIER_BINGHAM_DEFAULTS = {"z_bound": "clamp", "frame_offset": 0.0}
+
+
 def with_legacy_head(saved: Mapping[str, Any]) -> dict[str, Any]:
     """A config mapping from a checkpoint, with each Bingham option it lacks set to what the
     run did before the option existed (:data:`LEGACY_BINGHAM_OPTIONS`).
 
     So an old run keeps its meaning when it is read back (a resume then sees a change from
     the new defaults, and refuses it; a policy rebuilt from it is the one that was trained).
-    Other kinds, and options the mapping holds, are left as they are.
+    Options the mapping holds are left as they are. For other kinds the Bingham options
+    become today's defaults: they do nothing there, and a run saved before a default
+    changed holds the old one (:data:`EARLIER_BINGHAM_DEFAULTS`), which a resume would
+    otherwise take for a change.
     """
     out = dict(saved)
     head = out.get("head")
-    if isinstance(head, Mapping) and str(head.get("kind", "bpp_rotation")).startswith("bpp_"):
-        out["head"] = {**LEGACY_BINGHAM_OPTIONS, **head}
+    if isinstance(head, Mapping):
+        if str(head.get("kind", "bpp_rotation")).startswith("bpp_"):
+            out["head"] = {**LEGACY_BINGHAM_OPTIONS, **head}
+        else:
+            out["head"] = {**head, **{k: v for k, v in BINGHAM_DEFAULTS.items() if k in head}}
     return out
 
 
@@ -166,7 +177,11 @@ class HeadConfig(BaseModel):
     @model_validator(mode="after")
     def _options_fit_kind(self) -> HeadConfig:
         if not self.is_bingham:
-            changed = [k for k, v in BINGHAM_DEFAULTS.items() if getattr(self, k) != v]
+            changed = [
+                k
+                for k, v in BINGHAM_DEFAULTS.items()
+                if getattr(self, k) not in (v, EARLIER_BINGHAM_DEFAULTS.get(k, v))
+            ]
             if changed:
                 raise ValueError(
                     f"{', '.join(changed)} apply to Bingham kinds only, not {self.kind!r}"

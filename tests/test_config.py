@@ -100,8 +100,8 @@ def test_tangent_kinds_and_the_new_bingham_options_fit_their_envs_and_kinds():
     assert ppo_state_independent(pose_head) == [3, 4, 5, 9, 10, 11, 13]
     with pytest.raises(ConfigError, match=r"head\.kind"):
         load_config(None, ["head.kind=gpp_tangent_pose"])  # a pose head on Wahba
-    with pytest.raises(ConfigError, match="z_bound, frame apply to Bingham kinds only"):
-        load_config(None, ["head.kind=gpp_tangent", "head.z_bound=clamp", "head.frame=polar"])
+    with pytest.raises(ConfigError, match="frame, frame_offset apply to Bingham kinds only"):
+        load_config(None, ["head.kind=gpp_tangent", "head.frame=polar", "head.frame_offset=2"])
     with pytest.raises(ConfigError, match="frame_offset"):
         load_config(None, ["head.frame_offset=.inf"])
     with pytest.raises(ConfigError, match="z_bound"):
@@ -130,6 +130,18 @@ def test_state_independent_z_makes_the_bingham_dispersions_ppo_constants():
     z = policy.distribution(torch.randn(5, 32, 6)).bingham.z
     assert torch.allclose(z, torch.tensor([-3.0, -2.0, -1.0]).expand(5, 3))
     assert policy.pi[-1].out_features == 16
+
+
+def test_a_gaussian_run_saved_before_the_bingham_defaults_changed_still_loads():
+    """A run config holds every field, so a GPP run saved under the paper's map holds
+    ``z_bound: clamp`` and ``frame_offset: 0``; reading it back must not call them a
+    Bingham option set on a Gaussian head."""
+    for kind in ("gpp_rotation", "gpp_rotation_tanh", "gpp_tangent"):
+        saved = load_config(None, [f"head.kind={kind}"]).model_dump(mode="json")
+        saved["head"].update(z_bound="clamp", frame_offset=0.0)
+        assert RunConfig.model_validate(saved).head.kind == kind
+    with pytest.raises(ConfigError, match="frame_offset apply to Bingham kinds only"):
+        load_config(None, ["head.kind=gpp_rotation", "head.frame_offset=0.5"])
 
 
 def test_mode_first_reaches_the_head():

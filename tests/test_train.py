@@ -185,6 +185,16 @@ def test_resume_of_a_bingham_run_from_before_z_bound_and_frame_keeps_its_paramet
     assert train(tiny(tmp_path, "sac", total_steps=64, head=paper), resume=True)["steps"] == 64
 
 
+def test_a_gaussian_run_saved_under_the_papers_bingham_defaults_resumes(tmp_path):
+    """A GPP run saved before the Bingham defaults changed holds ``z_bound: clamp`` and
+    ``frame_offset: 0``, which do nothing for its head: resuming it with today's defaults is
+    no change of the run."""
+    torch.set_num_threads(1)
+    paper = {"kind": "gpp_rotation", "z_bound": "clamp", "frame_offset": 0.0}
+    train(tiny(tmp_path, "ppo", total_steps=32, head=paper))
+    assert train(tiny(tmp_path, "ppo", total_steps=64), resume=True)["steps"] == 64
+
+
 def test_cli_trains_and_writes_the_run_directory(tmp_path, capsys):
     torch.set_num_threads(1)
     config = tmp_path / "c.yaml"
