@@ -580,6 +580,10 @@ def test_an_actor_stopped_for_10_s_stalls_neither_the_learner_nor_the_other_acto
         procs.start("actor1", "actor", *cfg, "--index", "1")
         wait_for(lambda: watch.get("learner", "n_updates") > 50, 120, "the learner to train")
         wait_for(lambda: watch.get("actor1", "version") > 0, 30, "actor1 to get weights")
+        # From a steady state: in one full-suite run, actor1 had only its join reply
+        # (version 1) for over 7 s after it joined, before any stop.
+        joined = watch.get("actor1", "version")
+        wait_for(lambda: watch.get("actor1", "version") > joined + 5, 30, "actor1 to follow")
         time.sleep(2.0)
         before = watch.latest_of("learner"), watch.latest_of("actor1")
         os.killpg(procs.procs["actor0"].pid, signal.SIGSTOP)
