@@ -834,8 +834,10 @@ def weights_stamp(data: bytes | memoryview, limits: Limits = Limits()) -> tuple[
         stamp = (header["incarnation"], header["version"])
     except (ValueError, KeyError, TypeError) as err:
         raise WireError(Reason.BAD_HEADER, f"weights header unreadable: {err}") from None
-    if not all(type(x) is int and x >= 0 for x in stamp):
-        raise WireError(Reason.BAD_VALUE, f"weights stamp must be integers >= 0, got {stamp}")
+    for name, value in zip(("incarnation", "version"), stamp, strict=True):
+        if type(value) is not int:
+            raise WireError(Reason.BAD_VALUE, f"{name} must be an integer, got {value!r}")
+        _check_counter(name, value, 0)  # decode_weights's bounds
     return stamp
 
 
