@@ -156,7 +156,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from benchmarks.soak import WARM_KERNELS, broadcast_ms, free_port, rss_mb, stop
+from benchmarks.soak import WARM_KERNELS, broadcast_ms, free_port, rss_mb, status_field, stop
 from benchmarks.workloads import Workload
 from services.actor_service import actor_name
 from services.config import TransportConfig
@@ -724,13 +724,7 @@ def cpu_seconds(pid: int) -> float:
 
 def threads_of(pid: int) -> int:
     """Threads of ``pid`` (0 once it is gone)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("Threads:"):
-                return int(line.split()[1])
-    except FileNotFoundError:
-        pass
-    return 0
+    return status_field(pid, "Threads") or 0
 
 
 def socket_bytes(pids: Sequence[int]) -> dict[str, int]:

@@ -147,15 +147,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def rss_mb(pid: int) -> float:
-    """Resident set size of ``pid`` in MiB (NaN once it is gone)."""
+def status_field(pid: int, field: str) -> int | None:
+    """The number of ``field`` in ``/proc/<pid>/status`` (None once ``pid`` is gone)."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
+            if line.startswith(f"{field}:"):
+                return int(line.split()[1])
     except FileNotFoundError:
         pass
-    return math.nan
+    return None
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of ``pid`` in MiB (NaN once it is gone)."""
+    kib = status_field(pid, "VmRSS")
+    return math.nan if kib is None else kib / 1024
 
 
 def stop(proc: subprocess.Popen, grace_s: float) -> int:
