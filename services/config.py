@@ -85,8 +85,8 @@ LEGACY_BINGHAM_OPTIONS = {
 }
 
 
-#: Bingham options' defaults before the paired grid: a non-Bingham head accepts them too,
-#: because every run config saved before then holds them (a config holds every field).
+#: Bingham options' defaults before the paired grid. Every run config saved before then holds
+#: them (a config holds every field); a non-Bingham head reads them as today's.
 EARLIER_BINGHAM_DEFAULTS = {"z_bound": "clamp", "frame_offset": 0.0}
 
 
@@ -96,18 +96,12 @@ def with_legacy_head(saved: Mapping[str, Any]) -> dict[str, Any]:
 
     So an old run keeps its meaning when it is read back (a resume then sees a change from
     the new defaults, and refuses it; a policy rebuilt from it is the one that was trained).
-    Options the mapping holds are left as they are. For other kinds the Bingham options
-    become today's defaults: they do nothing there, and a run saved before a default
-    changed holds the old one (:data:`EARLIER_BINGHAM_DEFAULTS`), which a resume would
-    otherwise take for a change.
+    Other kinds, and options the mapping holds, are left as they are.
     """
     out = dict(saved)
     head = out.get("head")
-    if isinstance(head, Mapping):
-        if str(head.get("kind", "bpp_rotation")).startswith("bpp_"):
-            out["head"] = {**LEGACY_BINGHAM_OPTIONS, **head}
-        else:
-            out["head"] = {**head, **{k: v for k, v in BINGHAM_DEFAULTS.items() if k in head}}
+    if isinstance(head, Mapping) and str(head.get("kind", "bpp_rotation")).startswith("bpp_"):
+        out["head"] = {**LEGACY_BINGHAM_OPTIONS, **head}
     return out
 
 
@@ -174,14 +168,23 @@ class HeadConfig(BaseModel):
         "PPO's 0.01 output scale each update turns the frame 100 times further).",
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _earlier_defaults_are_todays(cls, data: Any) -> Any:
+        """A non-Bingham head that holds a Bingham option's earlier default holds today's:
+        the option does nothing there, so loading and resuming a run saved before the
+        default changed see no difference (:data:`EARLIER_BINGHAM_DEFAULTS`)."""
+        if isinstance(data, Mapping) and not str(data.get("kind", "bpp_rotation")).startswith(
+            "bpp_"
+        ):
+            earlier = [k for k, v in EARLIER_BINGHAM_DEFAULTS.items() if k in data and data[k] == v]
+            data = {**data, **{k: BINGHAM_DEFAULTS[k] for k in earlier}}
+        return data
+
     @model_validator(mode="after")
     def _options_fit_kind(self) -> HeadConfig:
         if not self.is_bingham:
-            changed = [
-                k
-                for k, v in BINGHAM_DEFAULTS.items()
-                if getattr(self, k) not in (v, EARLIER_BINGHAM_DEFAULTS.get(k, v))
-            ]
+            changed = [k for k, v in BINGHAM_DEFAULTS.items() if getattr(self, k) != v]
             if changed:
                 raise ValueError(
                     f"{', '.join(changed)} apply to Bingham kinds only, not {self.kind!r}"
