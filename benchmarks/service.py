@@ -61,7 +61,6 @@ import math
 import os
 import pathlib
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -71,6 +70,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from soak import free_port
 from timing import best_block_times
 from workloads import ACTOR, Workload, pickcube_obs_shape, workloads
 
@@ -158,12 +158,6 @@ def ingest_rows(ws: Sequence[Workload]) -> list[list[str]]:
 
 
 # ---- codec over Zenoh --------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def zenoh_config(listen: str | None = None, connect: str | None = None):
     import zenoh
 
